@@ -1,0 +1,25 @@
+"""The package's errors: catch :class:`FemregError` to catch them all."""
+
+from __future__ import annotations
+
+__all__ = ["FemregError", "SceneError", "LoadError", "SolverError", "TargetError"]
+
+
+class FemregError(Exception):
+    """Base class of every error raised by femreg_fenicsx."""
+
+
+class SceneError(FemregError, ValueError):
+    """A scene (file or object) is invalid. The message names the entry and what was expected."""
+
+
+class LoadError(FemregError, ValueError):
+    """A load cannot be applied (e.g. forces with a net force or moment on a floating body)."""
+
+
+class SolverError(FemregError, RuntimeError):
+    """A linear solve or factorization failed or is not trustworthy."""
+
+
+class TargetError(FemregError, ValueError):
+    """A target surface is invalid (open, degenerate, or matching no moving surface)."""

@@ -1,0 +1,247 @@
+"""Meshes of scenes: gmsh builders (built on rank 0, distributed), ``.msh`` I/O, tag checks.
+
+Builders return a gmsh model on rank 0 with physical groups; :func:`build` turns it into a
+distributed DOLFINx mesh with cell and facet tags. Meshes are saved as gmsh ``.msh`` files,
+which every supported DOLFINx reads back with their tags, so a scene file in ``meshes/``
+sits beside its geometry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from mpi4py import MPI
+
+import dolfinx
+import gmsh
+import numpy as np
+
+from femreg_fenicsx import compat
+from femreg_fenicsx.exceptions import SceneError
+from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
+
+__all__ = ["BUILDERS", "MeshData", "build", "check_tags", "load", "two_spheres", "two_spheres_scene"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class MeshData:
+    """A distributed mesh with its cell and facet tags."""
+
+    mesh: dolfinx.mesh.Mesh
+    cell_tags: Any
+    facet_tags: Any
+
+    @property
+    def comm(self) -> MPI.Comm:
+        return self.mesh.comm
+
+
+# --- builders (gmsh, rank 0 only) -------------------------------------------------------------
+
+def _two_spheres_model(inner_radius: float = 3.0, outer_radius: float = 3.75,
+                       mesh_size: float = 0.5, inner_tag: int = 1, outer_tag: int = 2,
+                       interface_tag: int = 3, surface_tag: int = 4) -> None:
+    """Two concentric spheres, fragmented so the interface is conforming (current gmsh model)."""
+    if not 0 < inner_radius < outer_radius:
+        raise SceneError(f"two_spheres: need 0 < inner_radius < outer_radius, "
+                         f"got {inner_radius}, {outer_radius}")
+    if not mesh_size > 0:
+        raise SceneError(f"two_spheres: mesh_size = {mesh_size} must be > 0")
+    occ = gmsh.model.occ
+    outer = occ.addSphere(0, 0, 0, outer_radius)
+    inner = occ.addSphere(0, 0, 0, inner_radius)
+    occ.fragment([(3, outer)], [(3, inner)])
+    occ.synchronize()
+
+    def radius(e: tuple[int, int]) -> float:  # half the bounding-box width
+        x0, y0, z0, x1, y1, z1 = gmsh.model.getBoundingBox(*e)
+        return 0.5 * (x1 - x0)
+
+    vols = sorted(gmsh.model.getEntities(3), key=radius)
+    core, shell = vols[0][1], vols[1][1]
+    surfs = gmsh.model.getEntities(2)
+
+    iface = min(surfs, key=radius)[1]
+    outer_s = max(surfs, key=radius)[1]
+    gmsh.model.addPhysicalGroup(3, [core], inner_tag)
+    gmsh.model.setPhysicalName(3, inner_tag, "inner")
+    gmsh.model.addPhysicalGroup(3, [shell], outer_tag)
+    gmsh.model.setPhysicalName(3, outer_tag, "outer")
+    gmsh.model.addPhysicalGroup(2, [iface], interface_tag)
+    gmsh.model.setPhysicalName(2, interface_tag, "inner_surface")
+    gmsh.model.addPhysicalGroup(2, [outer_s], surface_tag)
+    gmsh.model.setPhysicalName(2, surface_tag, "outer_surface")
+    gmsh.option.setNumber("Mesh.CharacteristicLengthMin", mesh_size)
+    gmsh.option.setNumber("Mesh.CharacteristicLengthMax", mesh_size)
+    gmsh.option.setNumber("Mesh.CharacteristicLengthFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.Algorithm3D", 1)  # Delaunay: deterministic
+    gmsh.option.setNumber("Mesh.Optimize", 1)
+    gmsh.model.mesh.generate(3)
+
+
+BUILDERS: dict[str, Callable[..., None]] = {"two_spheres": _two_spheres_model}
+
+
+def build(builder: str, comm: MPI.Comm, *, msh_file: Path | str | None = None,
+          **params: Any) -> MeshData:
+    """Run a gmsh builder on rank 0 of ``comm`` and distribute the mesh. Collective.
+
+    Args:
+        builder: Name in :data:`BUILDERS`.
+        comm: Communicator of the mesh.
+        msh_file: If given, the gmsh mesh is also written there (by rank 0).
+        params: Builder keyword arguments.
+    """
+    if builder not in BUILDERS:
+        raise SceneError(f"unknown mesh builder {builder!r}, expected one of {sorted(BUILDERS)}")
+    err: str | None = None
+    if comm.rank == 0:
+        _gmsh_start()
+        gmsh.model.add(builder)
+        try:
+            BUILDERS[builder](**params)
+            if msh_file is not None:
+                Path(msh_file).parent.mkdir(parents=True, exist_ok=True)
+                gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+                gmsh.write(str(msh_file))
+        except (SceneError, TypeError) as e:
+            err = str(e)
+    err = comm.bcast(err, root=0)
+    if err is not None:
+        if comm.rank == 0:
+            gmsh.finalize()
+        raise SceneError(f"mesh builder {builder!r}: {err}")
+    try:
+        msh, ct, ft = compat.gmsh_model_to_mesh(gmsh.model if comm.rank == 0 else None, comm, 0)
+    finally:
+        if comm.rank == 0:
+            gmsh.finalize()
+    return MeshData(msh, ct, ft)
+
+
+def _gmsh_start() -> None:
+    if not getattr(gmsh, "isInitialized", lambda: False)():
+        gmsh.initialize()
+    gmsh.option.setNumber("General.Terminal", 0)
+
+
+def load(path: Path | str, comm: MPI.Comm) -> MeshData:
+    """Read a gmsh ``.msh`` file (on rank 0) with its physical groups as tags. Collective."""
+    path = Path(path)
+    ok = comm.bcast(path.is_file() if comm.rank == 0 else None, root=0)
+    if not ok:
+        raise SceneError(f"mesh file {str(path)!r} does not exist")
+    if comm.rank == 0:
+        _gmsh_start()
+        gmsh.model.add("from_file")
+        gmsh.merge(str(path))
+    try:
+        msh, ct, ft = compat.gmsh_model_to_mesh(gmsh.model if comm.rank == 0 else None, comm, 0)
+    finally:
+        if comm.rank == 0:
+            gmsh.finalize()
+    return MeshData(msh, ct, ft)
+
+
+def write_msh(builder: str, path: Path | str, **params: Any) -> Path:
+    """Run a builder and only write its ``.msh`` file (serial, no DOLFINx mesh)."""
+    path = Path(path)
+    _gmsh_start()
+    try:
+        gmsh.model.add(builder)
+        BUILDERS[builder](**params)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+        gmsh.write(str(path))
+    finally:
+        gmsh.finalize()
+    return path
+
+
+def for_scene(scene: Scene, comm: MPI.Comm) -> MeshData:
+    """The mesh of a scene (file or builder), with its tags checked. Collective."""
+    if scene.mesh.file is not None:
+        md = load(scene.mesh_path(), comm)
+    else:
+        md = build(scene.mesh.builder, comm, **dict(scene.mesh.params))
+    check_tags(scene, md)
+    return md
+
+
+def check_tags(scene: Scene, md: MeshData) -> None:
+    """Raise SceneError if a scene tag is absent from the mesh. Collective."""
+    comm = md.comm
+    cell_vals = set(np.unique(md.cell_tags.values).tolist())
+    facet_vals = set(np.unique(md.facet_tags.values).tolist())
+    cell_vals = set().union(*comm.allgather(cell_vals))
+    facet_vals = set().union(*comm.allgather(facet_vals))
+    for s in scene.subdomains:
+        if s.tag not in cell_vals:
+            raise SceneError(f"scene {scene.name!r}: subdomain {s.name!r} has tag {s.tag}, "
+                             f"absent from the mesh (cell tags {sorted(cell_vals)})")
+    for b in scene.boundaries:
+        if b.tag not in facet_vals:
+            raise SceneError(f"scene {scene.name!r}: boundary {b.name!r} has tag {b.tag}, "
+                             f"absent from the mesh (facet tags {sorted(facet_vals)})")
+    untagged = cell_vals - {s.tag for s in scene.subdomains}
+    if untagged:
+        raise SceneError(f"scene {scene.name!r}: mesh cell tags {sorted(untagged)} belong to "
+                         "no subdomain")
+
+
+# --- the paper's synthetic scene --------------------------------------------------------------
+
+def two_spheres_scene(*, E_inner: float = 100.0, E_outer: float = 10.0, nu_inner: float = 0.40,
+                      nu_outer: float = 0.35, inner_radius: float = 3.0,
+                      outer_radius: float = 3.75, mesh_size: float = 0.5,
+                      outer_role: str = "force", msh_file: str | None = None,
+                      base_dir: Path | str = ".") -> Scene:
+    """The paper's two concentric spheres (Fig. 2): outer E is the reference.
+
+    Forces act on the outer surface (``outer_role``); both surfaces are moving surfaces.
+    The mesh comes from the ``two_spheres`` builder, or from ``msh_file`` if given.
+    """
+    if msh_file is None:
+        spec = MeshSpec(builder="two_spheres",
+                        params={"inner_radius": inner_radius, "outer_radius": outer_radius,
+                                "mesh_size": mesh_size})
+    else:
+        spec = MeshSpec(file=msh_file)
+    return Scene(
+        name="two_spheres",
+        subdomains=(Subdomain(tag=1, name="inner", E=E_inner, nu=nu_inner),
+                    Subdomain(tag=2, name="outer", E=E_outer, nu=nu_outer, reference=True)),
+        boundaries=(Boundary(tag=3, name="inner_surface", role="free"),
+                    Boundary(tag=4, name="outer_surface", role=outer_role)),
+        mesh=spec, base_dir=base_dir)
+
+
+def two_spheres(comm: MPI.Comm, *, mesh_size: float = 0.5, inner_radius: float = 3.0,
+                outer_radius: float = 3.75, msh_file: Path | str | None = None) -> MeshData:
+    """Mesh of the two-sphere scene. Collective."""
+    return build("two_spheres", comm, msh_file=msh_file, mesh_size=mesh_size,
+                 inner_radius=inner_radius, outer_radius=outer_radius)
+
+
+def cached_msh(builder: str, directory: Path | str | None = None, **params: Any) -> Path:
+    """Path of a ``.msh`` file for (builder, params), written once on rank 0 of COMM_WORLD.
+
+    Used to give serial and parallel runs the *same* mesh. Collective on COMM_WORLD.
+    """
+    comm = MPI.COMM_WORLD
+    directory = Path(directory or tempfile.gettempdir()) / "femreg_meshes"
+    key = "_".join(f"{k}{params[k]}" for k in sorted(params))
+    path = directory / f"{builder}_{key}.msh"
+    if comm.rank == 0 and not path.is_file():
+        tmp = path.with_suffix(f".{MPI.Get_processor_name()}.tmp.msh")
+        write_msh(builder, tmp, **params)
+        tmp.replace(path)
+    comm.Barrier()
+    return path

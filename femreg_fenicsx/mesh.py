@@ -25,7 +25,8 @@ from femreg_fenicsx import compat
 from femreg_fenicsx.exceptions import SceneError
 from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
 
-__all__ = ["BUILDERS", "MeshData", "build", "check_tags", "load", "two_spheres", "two_spheres_scene"]
+__all__ = ["BUILDERS", "MeshData", "build", "cached_msh", "check_tags", "for_scene", "layered_box_scene",
+           "load", "two_spheres", "two_spheres_scene", "write_msh"]
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +87,45 @@ def _two_spheres_model(inner_radius: float = 3.0, outer_radius: float = 3.75,
     gmsh.model.mesh.generate(3)
 
 
-BUILDERS: dict[str, Callable[..., None]] = {"two_spheres": _two_spheres_model}
+def _layered_box_model(length: float = 4.0, width: float = 4.0, height: float = 2.0,
+                       interface_height: float = 1.0, mesh_size: float = 0.5) -> None:
+    """A box of two layers (bottom tag 1, top tag 2) — a scene with a fixed boundary.
+
+    Facet tags: 3 interface, 4 top face, 5 bottom face, 6 sides.
+    """
+    if not 0 < interface_height < height or min(length, width) <= 0:
+        raise SceneError(f"layered_box: need 0 < interface_height < height and positive sizes, "
+                         f"got {length}, {width}, {height}, {interface_height}")
+    if not mesh_size > 0:
+        raise SceneError(f"layered_box: mesh_size = {mesh_size} must be > 0")
+    occ = gmsh.model.occ
+    lower = occ.addBox(0, 0, 0, length, width, interface_height)
+    upper = occ.addBox(0, 0, interface_height, length, width, height - interface_height)
+    occ.fragment([(3, lower)], [(3, upper)])
+    occ.synchronize()
+    tol = 1e-4 * height  # OCC pads bounding boxes by ~1e-7
+    vols = sorted(gmsh.model.getEntities(3), key=lambda e: occ.getCenterOfMass(*e)[2])
+    groups: dict[int, list[int]] = {3: [], 4: [], 5: [], 6: []}
+    for _, s in gmsh.model.getEntities(2):
+        x0, y0, z0, x1, y1, z1 = gmsh.model.getBoundingBox(2, s)
+        if abs(z1 - z0) < tol:
+            z = 0.5 * (z0 + z1)
+            key = 5 if abs(z) < tol else (4 if abs(z - height) < tol else 3)
+        else:
+            key = 6
+        groups[key].append(s)
+    gmsh.model.addPhysicalGroup(3, [vols[0][1]], 1)
+    gmsh.model.addPhysicalGroup(3, [vols[1][1]], 2)
+    for tag, ents in groups.items():
+        gmsh.model.addPhysicalGroup(2, ents, tag)
+    gmsh.option.setNumber("Mesh.CharacteristicLengthMin", mesh_size)
+    gmsh.option.setNumber("Mesh.CharacteristicLengthMax", mesh_size)
+    gmsh.option.setNumber("Mesh.Algorithm3D", 1)
+    gmsh.model.mesh.generate(3)
+
+
+BUILDERS: dict[str, Callable[..., None]] = {"two_spheres": _two_spheres_model,
+                                            "layered_box": _layered_box_model}
 
 
 def build(builder: str, comm: MPI.Comm, *, msh_file: Path | str | None = None,
@@ -220,6 +259,24 @@ def two_spheres_scene(*, E_inner: float = 100.0, E_outer: float = 10.0, nu_inner
                     Subdomain(tag=2, name="outer", E=E_outer, nu=nu_outer, reference=True)),
         boundaries=(Boundary(tag=3, name="inner_surface", role="free"),
                     Boundary(tag=4, name="outer_surface", role=outer_role)),
+        mesh=spec, base_dir=base_dir)
+
+
+def layered_box_scene(*, E_bottom: float = 10.0, E_top: float = 50.0, nu: float = 0.3,
+                      mesh_size: float = 0.5, msh_file: str | None = None,
+                      base_dir: Path | str = ".") -> Scene:
+    """A two-layer box: bottom face fixed, top face loaded (force), bottom layer the
+    reference; top face and interface are moving surfaces."""
+    spec = (MeshSpec(builder="layered_box", params={"mesh_size": mesh_size})
+            if msh_file is None else MeshSpec(file=msh_file))
+    return Scene(
+        name="layered_box",
+        subdomains=(Subdomain(tag=1, name="bottom", E=E_bottom, nu=nu, reference=True),
+                    Subdomain(tag=2, name="top", E=E_top, nu=nu)),
+        boundaries=(Boundary(tag=3, name="interface", role="free"),
+                    Boundary(tag=4, name="top_face", role="force"),
+                    Boundary(tag=5, name="bottom_face", role="fixed", moving=False),
+                    Boundary(tag=6, name="sides", role="free", moving=False)),
         mesh=spec, base_dir=base_dir)
 
 

@@ -35,7 +35,8 @@ from femreg_fenicsx.exceptions import LoadError, SceneError, SolverError
 from femreg_fenicsx.forms import (ConstitutiveLaw, elasticity_forms, isotropic_stress,
                                   pressure_form, set_piecewise)
 from femreg_fenicsx.mesh import MeshData, check_tags
-from femreg_fenicsx.nodes import NodeSet, block_node_ids, boundary_blocks, node_set
+from femreg_fenicsx.nodes import (NodeSet, block_node_ids, boundary_blocks, node_set,
+                                  surface_triangles)
 from femreg_fenicsx.scene import Scene
 
 __all__ = ["ForwardProblem", "SOLVERS", "rigid_body_modes"]
@@ -98,6 +99,10 @@ class Stats:
     factorize_s: float = 0.0
     solves: int = 0
     solve_s: float = 0.0
+    krylov_solves: int = 0
+    krylov_iterations: int = 0
+    krylov_fallbacks: int = 0
+    krylov_s: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
@@ -115,6 +120,11 @@ class ForwardProblem:
         solver: Key of :data:`SOLVERS` (``"mumps"`` default, ``"cg-gamg"``).
         petsc_options: Extra PETSc options (override the solver's).
         options_prefix: PETSc options prefix of this problem's KSP.
+        reuse: After a change of E: ``"refactor"`` (numeric refactorization, default) or
+            ``"krylov"``: CG on K(E_new) preconditioned by the kept factorization of
+            K(E_old), falling back to refactorization when it needs more than
+            ``krylov_max_it`` iterations. Both are exact to solver tolerance.
+        krylov_rtol, krylov_max_it: Tolerance and iteration cap of the ``"krylov"`` route.
 
     Attributes:
         V: P1 vector displacement space.
@@ -129,9 +139,14 @@ class ForwardProblem:
     def __init__(self, scene: Scene, meshdata: MeshData, *,
                  law: ConstitutiveLaw = isotropic_stress, solver: str = "mumps",
                  petsc_options: Mapping[str, object] | None = None,
-                 options_prefix: str = "femreg_forward_") -> None:
+                 options_prefix: str = "femreg_forward_", reuse: str = "refactor",
+                 krylov_rtol: float = 1e-12, krylov_max_it: int = 30) -> None:
         if solver not in SOLVERS:
             raise SceneError(f"solver = {solver!r}, expected one of {sorted(SOLVERS)}")
+        if reuse not in ("refactor", "krylov"):
+            raise SceneError(f"reuse = {reuse!r}, expected 'refactor' or 'krylov'")
+        if reuse == "krylov" and solver != "mumps":
+            raise SceneError("reuse = 'krylov' needs a direct solver (solver='mumps')")
         check_tags(scene, meshdata)
         t0 = time.perf_counter()
         self.scene = scene
@@ -145,6 +160,7 @@ class ForwardProblem:
         self._node_ids = block_node_ids(self.V)
         self.floating = scene.is_floating
         self.stats = Stats()
+        self._triangles: dict[str, np.ndarray] = {}
 
         # constraints: only on fixed boundaries
         fixed_tags = [b.tag for b in scene.boundaries_with("fixed")]
@@ -173,6 +189,9 @@ class ForwardProblem:
         # (a matrix from create_matrix that is assembled empty loses its pattern: duplicate)
         self.K = self.K_j[0].duplicate(copy=True)
         self.K.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+        # the matrix whose factorization is kept (a copy of K at factorization time)
+        self._K_fact = self.K_j[0].duplicate(copy=True)
+        self._K_fact.setOption(PETSc.Mat.Option.SYMMETRIC, True)
         self._bc_diag = self.K.createVecRight()
         if self.bcs:
             arr = self._bc_diag.getArray()
@@ -184,9 +203,10 @@ class ForwardProblem:
         # rigid-body modes: null space of floating scenes, near-null space for AMG
         self._rigid = rigid_body_modes(self.V)
         self._nullspace = PETSc.NullSpace().create(vectors=self._rigid, comm=self.comm)
-        if self.floating:
-            self.K.setNullSpace(self._nullspace)
-        self.K.setNearNullSpace(self._nullspace)
+        for M in (self.K, self._K_fact):
+            if self.floating:
+                M.setNullSpace(self._nullspace)
+            M.setNearNullSpace(self._nullspace)
 
         # solver with its own options prefix
         self.solver = solver
@@ -196,9 +216,11 @@ class ForwardProblem:
         opts.update(petsc_options or {})
         self._prefix = options_prefix
         self.ksp = self._make_ksp(opts, options_prefix)
+        self.reuse = reuse
+        self._krylov = self._make_krylov(krylov_rtol, krylov_max_it) if reuse == "krylov" else None
         self.treatment = self._describe()
         self._E = np.array([s.E for s in scene.subdomains], dtype=np.float64)
-        self._factorized = False
+        self._fact_E: np.ndarray | None = None
         self.null_pivots: int | None = None
         self.stats.assemble_s += time.perf_counter() - t0
         self.set_E(self._E)
@@ -211,6 +233,24 @@ class ForwardProblem:
         for k, v in opts.items():
             options[f"{prefix}{k}"] = ("true" if v else "false") if isinstance(v, bool) else v
         ksp.setFromOptions()
+        return ksp
+
+    def _make_krylov(self, rtol: float, max_it: int) -> PETSc.KSP:
+        """CG on K whose preconditioner is the kept factorization (of ``_K_fact``)."""
+        fwd = self
+
+        class _KeptLU:
+            def apply(self, pc: PETSc.PC, x: PETSc.Vec, y: PETSc.Vec) -> None:
+                fwd.ksp.solve(x, y)
+
+        ksp = self._make_ksp({"ksp_type": "cg", "ksp_rtol": rtol, "ksp_atol": 0.0,
+                              "ksp_max_it": max_it, "ksp_norm_type": "unpreconditioned"},
+                             self._prefix + "krylov_")
+        pc = ksp.getPC()
+        pc.setType(PETSc.PC.Type.PYTHON)
+        self._kept_lu = _KeptLU()  # petsc4py keeps no reference to the context
+        pc.setPythonContext(self._kept_lu)
+        ksp.setOperators(self.K)
         return ksp
 
     def _describe(self) -> str:
@@ -257,19 +297,19 @@ class ForwardProblem:
         self.K.assemble()
         set_piecewise(self.forms.E, self.meshdata.cell_tags,
                       {s.tag: float(e) for s, e in zip(self.scene.subdomains, E)})
-        self._factorized = False
         self.stats.assemble_s += time.perf_counter() - t0
 
     # --- factorization and solves ----------------------------------------------------------------
     def factorize(self) -> float:
         """(Re)factorize K(E) now; returns the seconds it took. Collective."""
         t0 = time.perf_counter()
-        self.ksp.setOperators(self.K)
+        self.K.copy(self._K_fact, PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        self.ksp.setOperators(self._K_fact)
         self.ksp.setUp()
         dt = time.perf_counter() - t0
         self.stats.factorizations += 1
         self.stats.factorize_s += dt
-        self._factorized = True
+        self._fact_E = self._E.copy()
         if self.floating and self.solver == "mumps":
             F = self.ksp.getPC().getFactorMatrix()
             self.null_pivots = int(F.getMumpsInfog(28))
@@ -299,8 +339,6 @@ class ForwardProblem:
         ``project`` (then its rigid part is removed first, on a copy); the solution is the
         one orthogonal to the rigid modes. Collective.
         """
-        if not self._factorized:
-            self.factorize()
         if self.floating:
             imb = self.imbalance(b)
             if imb > tol:
@@ -313,6 +351,15 @@ class ForwardProblem:
                 self._nullspace.remove(b)
         if x is None:
             x = self.K.createVecLeft()
+        current = self._fact_E is not None and np.array_equal(self._fact_E, self._E)
+        if not current and self._krylov is not None and self._fact_E is not None:
+            if self._solve_krylov(b, x):
+                if self.floating:
+                    self._nullspace.remove(x)
+                return x
+            current = False
+        if not current:
+            self.factorize()
         t0 = time.perf_counter()
         self.ksp.solve(b, x)
         self.stats.solve_s += time.perf_counter() - t0
@@ -323,6 +370,23 @@ class ForwardProblem:
         if self.floating:
             self._nullspace.remove(x)
         return x
+
+    def _solve_krylov(self, b: PETSc.Vec, x: PETSc.Vec) -> bool:
+        """CG with the kept factorization of K(E_old) as preconditioner; False if too slow."""
+        t0 = time.perf_counter()
+        x.set(0.0)
+        self._krylov.setOperators(self.K)
+        self._krylov.solve(b, x)
+        its = self._krylov.getIterationNumber()
+        ok = self._krylov.getConvergedReason() > 0
+        self.stats.krylov_s += time.perf_counter() - t0
+        self.stats.krylov_iterations += its
+        if ok:
+            self.stats.krylov_solves += 1
+        else:
+            self.stats.krylov_fallbacks += 1
+            log.debug("kept-factorization CG stopped after %d iterations: refactorizing", its)
+        return ok
 
     # --- forces ---------------------------------------------------------------------------------
     @property
@@ -432,6 +496,14 @@ class ForwardProblem:
         u.x.scatter_forward()
         return u
 
+    def surface_triangles(self, name: str) -> np.ndarray:
+        """(M, 3) triangles of a moving surface, indexing ``surfaces[name]``. Collective."""
+        if name not in self._triangles:
+            bnd = self.scene.boundary(name)
+            self._triangles[name] = surface_triangles(self.V, self.meshdata.facet_tags, bnd.tag,
+                                                      self.surfaces[name], self._node_ids)
+        return self._triangles[name]
+
     def surface_displacement(self, x: PETSc.Vec, name: str) -> np.ndarray:
         """(N, 3) displacement of a moving surface's vertices, in node-id order. Collective."""
         if name not in self.surfaces:
@@ -446,5 +518,9 @@ class ForwardProblem:
 
     def destroy(self) -> None:
         """Free PETSc objects (collective)."""
-        for obj in [self.ksp, self.K, self._bc_diag, *self.K_j, *self._rigid, self._nullspace]:
+        objs = [self.ksp, self.K, self._K_fact, self._bc_diag, *self.K_j, *self._rigid,
+                self._nullspace]
+        if self._krylov is not None:
+            objs.append(self._krylov)
+        for obj in objs:
             obj.destroy()

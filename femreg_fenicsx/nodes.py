@@ -20,7 +20,8 @@ import numpy as np
 
 from femreg_fenicsx import compat
 
-__all__ = ["NodeSet", "block_node_ids", "boundary_blocks", "node_set"]
+__all__ = ["NodeSet", "block_node_ids", "boundary_blocks", "node_set", "surface_triangles",
+           "vertex_blocks"]
 
 
 def block_node_ids(V: dolfinx.fem.FunctionSpace) -> np.ndarray:
@@ -92,6 +93,10 @@ class NodeSet:
         local = owned_array.reshape(-1, bs)[self.blocks]
         return self.gather(local)
 
+    def local_coords(self) -> np.ndarray:
+        """(n_local, 3) reference coordinates of this rank's vertices (not collective)."""
+        return self.coords[self.positions]
+
     def scatter_into(self, owned_array: np.ndarray, values: np.ndarray, bs: int = 3) -> None:
         """Write (N, bs) global values into this rank's owned-dof array (not collective)."""
         arr = owned_array.reshape(-1, bs)
@@ -124,3 +129,32 @@ def node_set(V: dolfinx.fem.FunctionSpace, facet_tags: dolfinx.mesh.MeshTags,
     perm = np.argsort(positions)
     return NodeSet(name=name, comm=comm, blocks=blocks[perm], positions=positions[perm],
                    node_ids=global_ids, coords=coords)
+
+
+def vertex_blocks(V: dolfinx.fem.FunctionSpace) -> np.ndarray:
+    """Block dof of every local vertex (P1: one block per vertex). Not collective."""
+    msh = V.mesh
+    c2v = compat.cell_vertices(msh)
+    dofs = compat.dofmap_array(V)
+    n = min(len(c2v), len(dofs))
+    nv = msh.topology.index_map(0).size_local + msh.topology.index_map(0).num_ghosts
+    out = np.full(nv, -1, dtype=np.int32)
+    out[c2v[:n].ravel()] = dofs[:n].ravel()
+    return out
+
+
+def surface_triangles(V: dolfinx.fem.FunctionSpace, facet_tags: dolfinx.mesh.MeshTags,
+                      tag: int, nodes: NodeSet, node_ids: np.ndarray) -> np.ndarray:
+    """(M, 3) triangles of the facets tagged ``tag``, as indices into ``nodes``' global
+    ordering, identical on every rank. Collective."""
+    msh = V.mesh
+    facets = facet_tags.indices[facet_tags.values == tag]
+    f2v = compat.facet_vertices(msh)[facets]
+    ids = node_ids[vertex_blocks(V)[f2v]]
+    tris = np.concatenate(nodes.comm.allgather(ids)).reshape(-1, 3)
+    _, first = np.unique(np.sort(tris, axis=1), axis=0, return_index=True)
+    tris = tris[np.sort(first)]
+    pos = np.searchsorted(nodes.node_ids, tris)
+    if np.any(pos >= nodes.size) or np.any(nodes.node_ids[np.minimum(pos, nodes.size - 1)] != tris):
+        raise RuntimeError(f"surface {nodes.name!r}: a facet vertex is not in the node set")
+    return pos

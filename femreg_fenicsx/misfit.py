@@ -1,0 +1,354 @@
+"""Target surfaces and the surface misfit Φ = ½ Σ_v |d(v + u(v), S_target)|² (paper Eq. 5).
+
+A :class:`TargetSurface` is a closed triangle surface matched to a moving surface by name.
+Targets come from a file (STL, PLY, OBJ, VTK… via meshio), from a forward run of a scene
+(:func:`target_from_displacement`), or from an analytic sphere (:func:`sphere_target`).
+
+Two distance modes:
+
+* ``"exact"`` (default): d = p − C(p), C the exact closest point on the target triangles.
+  Since ∂(½|d|²)/∂p = d wherever the closest point is unique, the misfit gradient needs no
+  Jacobian of d. Closest points come from libigl's AABB tree when ``igl`` is importable,
+  otherwise from scipy's cKDTree with an exact point–triangle projection over the
+  provably sufficient candidate set (both exact; see :func:`closest_points`).
+* ``"map"`` (the paper's): a vector distance map on a voxel grid (spacing in physical
+  units) with trilinear lookup; the gradient is the exact derivative of the interpolant
+  Jᵀd, so Φ and its gradient stay consistent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from femreg_fenicsx.exceptions import TargetError
+
+__all__ = ["DistanceMap", "TargetSurface", "closest_points", "point_triangle_closest",
+           "sphere_target", "target_from_displacement", "closest_point_backend"]
+
+log = logging.getLogger(__name__)
+
+try:  # libigl's AABB tree: fastest exact closest points where it is installed
+    import igl as _igl  # type: ignore[import-not-found]
+except ImportError:  # pragma: no cover - depends on the environment
+    _igl = None
+
+
+def closest_point_backend() -> str:
+    """``"libigl"`` or ``"scipy"``: which exact closest-point implementation is used."""
+    return "libigl" if _igl is not None else "scipy"
+
+
+# --- target surfaces --------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class TargetSurface:
+    """A closed, non-degenerate triangle surface.
+
+    Args:
+        name: Name of the moving surface it is the target of.
+        vertices: (n, 3) coordinates.
+        triangles: (m, 3) vertex indices.
+        source: Where it came from (for messages).
+    """
+
+    name: str
+    vertices: np.ndarray
+    triangles: np.ndarray
+    source: str = "array"
+
+    def __post_init__(self) -> None:
+        V = np.ascontiguousarray(self.vertices, dtype=np.float64)
+        F = np.ascontiguousarray(self.triangles, dtype=np.int64)
+        object.__setattr__(self, "vertices", V)
+        object.__setattr__(self, "triangles", F)
+        where = f"target {self.name!r} ({self.source})"
+        if V.ndim != 2 or V.shape[1] != 3 or len(V) < 4:
+            raise TargetError(f"{where}: vertices must be an (n >= 4, 3) array, got {V.shape}")
+        if F.ndim != 2 or F.shape[1] != 3 or len(F) < 4:
+            raise TargetError(f"{where}: triangles must be an (m >= 4, 3) array, got {F.shape}")
+        if not np.all(np.isfinite(V)):
+            raise TargetError(f"{where}: vertices contain NaN or inf")
+        if F.min() < 0 or F.max() >= len(V):
+            raise TargetError(f"{where}: triangle indices outside [0, {len(V)})")
+        e1 = V[F[:, 1]] - V[F[:, 0]]
+        e2 = V[F[:, 2]] - V[F[:, 0]]
+        area = 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+        scale = np.ptp(V, axis=0).max()
+        bad = np.flatnonzero(area <= 1e-12 * scale**2)
+        if len(bad):
+            raise TargetError(f"{where}: {len(bad)} degenerate triangle(s) (zero area), "
+                              f"first {bad[:5].tolist()}")
+        edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        if np.any(counts != 2):
+            n_open = int(np.sum(counts == 1))
+            n_multi = int(np.sum(counts > 2))
+            raise TargetError(f"{where}: surface is not closed: {n_open} boundary edge(s), "
+                              f"{n_multi} edge(s) shared by more than two triangles")
+
+    @classmethod
+    def from_file(cls, path: Path | str, name: str) -> TargetSurface:
+        """Read a triangle surface (STL, PLY, OBJ, VTK, …) with meshio; duplicate vertices
+        (as in STL) are merged."""
+        import meshio  # noqa: PLC0415
+
+        path = Path(path)
+        if not path.is_file():
+            raise TargetError(f"target {name!r}: file {str(path)!r} does not exist")
+        try:
+            m = meshio.read(str(path))
+        except Exception as err:  # meshio raises many types
+            raise TargetError(f"target {name!r}: cannot read {str(path)!r}: {err}") from None
+        tris = [c.data for c in m.cells if c.type == "triangle"]
+        if not tris:
+            raise TargetError(f"target {name!r}: {str(path)!r} has no triangles "
+                              f"(cell types {[c.type for c in m.cells]})")
+        V, F = _merge_duplicates(np.asarray(m.points, dtype=float)[:, :3], np.concatenate(tris))
+        return cls(name=name, vertices=V, triangles=F, source=str(path))
+
+    def write(self, path: Path | str) -> None:
+        """Write with meshio (format from the file suffix)."""
+        import meshio  # noqa: PLC0415
+
+        meshio.write_points_cells(str(path), self.vertices, [("triangle", self.triangles)])
+
+
+def _merge_duplicates(V: np.ndarray, F: np.ndarray, tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    scale = max(np.ptp(V, axis=0).max(), 1.0)
+    key = np.round(V / (tol * scale)).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return V[first], inverse.reshape(-1)[F]
+
+
+def sphere_target(name: str, radius: float, center: Sequence[float] = (0.0, 0.0, 0.0), *,
+                  subdivisions: int = 5) -> TargetSurface:
+    """An icosphere of given radius (vertices exactly on the sphere)."""
+    if not radius > 0:
+        raise TargetError(f"target {name!r}: radius = {radius} must be > 0")
+    t = (1 + 5**0.5) / 2
+    V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+                  [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
+    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9],
+                  [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2],
+                  [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
+                  [8, 6, 7], [9, 8, 1]])
+    for _ in range(subdivisions):
+        edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+        uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        mids = 0.5 * (V[uniq[:, 0]] + V[uniq[:, 1]])
+        m = len(F)
+        a, b, c = (len(V) + inv[:m], len(V) + inv[m:2 * m], len(V) + inv[2 * m:])
+        V = np.vstack([V, mids])
+        F = np.concatenate([np.c_[F[:, 0], a, c], np.c_[F[:, 1], b, a],
+                            np.c_[F[:, 2], c, b], np.c_[a, b, c]])
+    V = V / np.linalg.norm(V, axis=1)[:, None] * radius + np.asarray(center, float)
+    return TargetSurface(name=name, vertices=V, triangles=F, source=f"sphere r={radius}")
+
+
+def target_from_displacement(name: str, coords: np.ndarray, triangles: np.ndarray,
+                             displacement: np.ndarray) -> TargetSurface:
+    """The deformed surface (coords + displacement) with the same triangles."""
+    return TargetSurface(name=name, vertices=np.asarray(coords) + np.asarray(displacement),
+                         triangles=triangles, source="forward run")
+
+
+# --- exact closest points ---------------------------------------------------------------------
+
+def point_triangle_closest(P: np.ndarray, A: np.ndarray, B: np.ndarray,
+                           C: np.ndarray) -> np.ndarray:
+    """Closest points on triangles (A, B, C) to points P, row by row (Ericson's regions)."""
+    ab, ac, ap = B - A, C - A, P - A
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = P - B
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = P - C
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    out = np.empty_like(P)
+    done = np.zeros(len(P), dtype=bool)
+
+    def take(mask: np.ndarray, value: np.ndarray) -> None:
+        m = mask & ~done
+        out[m] = value[m]
+        done[m] = True
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        take((d1 <= 0) & (d2 <= 0), A)
+        take((d3 >= 0) & (d4 <= d3), B)
+        take((d6 >= 0) & (d5 <= d6), C)
+        v = d1 / (d1 - d3)
+        take((vc <= 0) & (d1 >= 0) & (d3 <= 0), A + v[:, None] * ab)
+        w = d2 / (d2 - d6)
+        take((vb <= 0) & (d2 >= 0) & (d6 <= 0), A + w[:, None] * ac)
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        take((va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0), B + w[:, None] * (C - B))
+        denom = 1.0 / (va + vb + vc)
+        v, w = vb * denom, vc * denom
+        take(np.ones(len(P), dtype=bool), A + v[:, None] * ab + w[:, None] * ac)
+    return out
+
+
+class _ScipyClosest:
+    """Exact closest points: candidates from a KD-tree on triangle centroids.
+
+    The nearest target vertex at distance r bounds the distance; every triangle containing a
+    point within r of the query has its centroid within r + ρ (ρ the largest centroid–vertex
+    distance), so all such triangles are tested exactly.
+    """
+
+    def __init__(self, V: np.ndarray, F: np.ndarray) -> None:
+        self.V, self.F = V, F
+        self.A, self.B, self.C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+        cent = (self.A + self.B + self.C) / 3
+        self.rho = float(np.max(np.linalg.norm(np.stack([self.A, self.B, self.C]) - cent, axis=2)))
+        self.vtree = cKDTree(V)
+        self.ctree = cKDTree(cent)
+
+    def __call__(self, P: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+        C = np.empty_like(P)
+        I = np.empty(len(P), dtype=np.int64)
+        for s in range(0, len(P), chunk):
+            Q = P[s:s + chunk]
+            r, _ = self.vtree.query(Q)
+            cands = self.ctree.query_ball_point(Q, r + self.rho + 1e-12)
+            counts = np.fromiter((len(c) for c in cands), dtype=np.int64, count=len(Q))
+            tri = np.fromiter((t for c in cands for t in c), dtype=np.int64, count=counts.sum())
+            owner = np.repeat(np.arange(len(Q)), counts)
+            pts = point_triangle_closest(Q[owner], self.A[tri], self.B[tri], self.C[tri])
+            d2 = np.einsum("ij,ij->i", pts - Q[owner], pts - Q[owner])
+            order = np.lexsort((d2, owner))  # by owner, then distance
+            first = order[np.r_[0, np.flatnonzero(np.diff(owner[order])) + 1]]
+            C[s:s + chunk] = pts[first]
+            I[s:s + chunk] = tri[first]
+        return C, I
+
+
+def closest_points(P: np.ndarray, target: TargetSurface, *,
+                   backend: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Exact closest points on ``target`` to points P (n, 3) and their triangle indices.
+
+    Args:
+        backend: ``"libigl"``, ``"scipy"`` or None (libigl when available).
+    """
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    backend = backend or closest_point_backend()
+    if len(P) == 0:
+        return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+    if backend == "libigl":
+        if _igl is None:
+            raise TargetError("closest_points: libigl is not installed")
+        _, I, C = _igl.point_mesh_squared_distance(P, target.vertices, target.triangles)
+        return np.asarray(C), np.asarray(I, dtype=np.int64)
+    if backend != "scipy":
+        raise TargetError(f"closest_points: backend = {backend!r}, expected 'libigl' or 'scipy'")
+    return _searcher(target)(P)
+
+
+_SEARCHERS: dict[int, tuple[TargetSurface, _ScipyClosest]] = {}
+
+
+def _searcher(target: TargetSurface) -> _ScipyClosest:
+    hit = _SEARCHERS.get(id(target))
+    if hit is None or hit[0] is not target:
+        if len(_SEARCHERS) > 32:
+            _SEARCHERS.clear()
+        hit = (target, _ScipyClosest(target.vertices, target.triangles))
+        _SEARCHERS[id(target)] = hit
+    return hit[1]
+
+
+# --- the paper's vector distance map ----------------------------------------------------------
+
+@dataclasses.dataclass
+class DistanceMap:
+    """Vector distance d(x) = x − C(x) sampled on a regular grid, trilinear lookup.
+
+    Attributes:
+        origin: (3,) coordinates of grid node (0, 0, 0).
+        spacing: (3,) grid spacing in physical units.
+        values: (nx, ny, nz, 3) distance vectors at the grid nodes.
+        name: Name of the moving surface it is the target of.
+    """
+
+    origin: np.ndarray
+    spacing: np.ndarray
+    values: np.ndarray
+    name: str = "target"
+
+    @classmethod
+    def from_surface(cls, target: TargetSurface, spacing: float | Sequence[float], *,
+                     padding: float | None = None) -> DistanceMap:
+        """Sample the exact vector distance to a target surface on a grid covering its
+        bounding box plus ``padding`` (default 10 grid cells)."""
+        h = np.broadcast_to(np.asarray(spacing, dtype=float), (3,)).copy()
+        if np.any(h <= 0):
+            raise TargetError(f"distance map for {target.name!r}: spacing = {spacing} must be > 0")
+        pad = 10 * h.max() if padding is None else float(padding)
+        lo = target.vertices.min(axis=0) - pad
+        hi = target.vertices.max(axis=0) + pad
+        n = np.ceil((hi - lo) / h).astype(int) + 1
+        axes = [lo[i] + h[i] * np.arange(n[i]) for i in range(3)]
+        X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        C, _ = closest_points(X, target)
+        return cls(origin=lo, spacing=h, values=(X - C).reshape(*n, 3), name=target.name)
+
+    def __call__(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(d, J): trilinear d(P) (n, 3) and its Jacobian ∂d/∂P (n, 3, 3)."""
+        P = np.asarray(P, dtype=float).reshape(-1, 3)
+        n = np.array(self.values.shape[:3])
+        s = (P - self.origin) / self.spacing
+        outside = np.any((s < 0) | (s > n - 1), axis=1)
+        if np.any(outside):
+            raise TargetError(f"distance map {self.name!r}: {int(outside.sum())} point(s) outside "
+                              f"the grid [{self.origin}, {self.origin + (n - 1) * self.spacing}]")
+        i0 = np.minimum(np.floor(s).astype(int), n - 2)
+        t = s - i0
+        d = np.zeros((len(P), 3))
+        J = np.zeros((len(P), 3, 3))
+        for corner in range(8):
+            o = np.array([(corner >> k) & 1 for k in range(3)])
+            w = np.where(o, t, 1 - t)  # (n, 3) factors
+            dw = np.where(o, 1.0, -1.0) / self.spacing  # derivative of each factor
+            val = self.values[i0[:, 0] + o[0], i0[:, 1] + o[1], i0[:, 2] + o[2]]
+            weight = w.prod(axis=1)
+            d += weight[:, None] * val
+            for k in range(3):
+                others = np.prod(np.delete(w, k, axis=1), axis=1)
+                J[:, :, k] += (dw[k] * others)[:, None] * val
+        return d, J
+
+
+# --- Φ on point sets --------------------------------------------------------------------------
+
+def residuals(P: np.ndarray, target: TargetSurface | DistanceMap) -> tuple[np.ndarray, np.ndarray]:
+    """(d, g): distance vectors at points P and ∂(½|d|²)/∂P for one target."""
+    if isinstance(target, DistanceMap):
+        d, J = target(P)
+        return d, np.einsum("nij,ni->nj", J, d)
+    C, _ = closest_points(P, target)
+    d = P - C
+    return d, d
+
+
+def check_targets(surface_names: Sequence[str],
+                  targets: Mapping[str, TargetSurface | DistanceMap]) -> None:
+    """Every moving surface has a target and every target a moving surface."""
+    extra = sorted(set(targets) - set(surface_names))
+    if extra:
+        raise TargetError(f"targets {extra} match no moving surface; moving surfaces are "
+                          f"{sorted(surface_names)}")
+    missing = sorted(set(surface_names) - set(targets))
+    if missing:
+        raise TargetError(f"moving surfaces {missing} have no target")

@@ -1,0 +1,228 @@
+"""The reduced functional Φ(E, F) and its exact gradient from one adjoint solve.
+
+Controls are one global numpy vector, identical on every rank (so scipy can run
+redundantly on each rank)::
+
+    x = [E_1, …, E_m,  f_1x, f_1y, f_1z,  f_2x, …]
+
+* ``E_i``: Young's moduli of the *free* subdomains, in scene order
+  (:attr:`ReducedFunctional.E_names`); the reference subdomain's E is not a control.
+* ``f``: nodal forces, three components per force node, nodes ordered by input node id
+  (:attr:`ReducedFunctional.force_node_ids`).
+
+Gradient (K symmetric, one adjoint solve on the forward's factorization):
+``K λ = g`` with g = ∂Φ/∂u at the moving-surface vertices; then
+``∂Φ/∂f = Sᵀ λ`` (λ at the force dofs) and ``∂Φ/∂E_j = −λᵀ K_j u``.
+
+Floating scenes: forces act through their equilibrated part, ``F = S P_f f`` with P_f the
+orthogonal projector off the rigid-body modes restricted to the force nodes, and
+u = K⁺F orthogonal to the rigid modes. Φ is then a function of P_f f only and its
+gradient lies in the equilibrated subspace (P_f ∇Φ = ∇Φ), so the optimizer never sees a
+direction that leaves it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping
+
+from mpi4py import MPI
+from petsc4py import PETSc
+
+import numpy as np
+
+from femreg_fenicsx.exceptions import SceneError
+from femreg_fenicsx.forward import ForwardProblem
+from femreg_fenicsx.misfit import DistanceMap, TargetSurface, check_targets, residuals
+
+__all__ = ["Evaluation", "ReducedFunctional"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class Evaluation:
+    """One forward evaluation: Φ, the displacement and per-surface misfits."""
+
+    x: np.ndarray
+    phi: float
+    u: PETSc.Vec
+    g: PETSc.Vec
+    surface_phi: dict[str, float]
+    n_vertices: int
+
+    @property
+    def rms(self) -> float:
+        """RMS surface distance sqrt(Σ|d|² / N)."""
+        return float(np.sqrt(2.0 * self.phi / max(self.n_vertices, 1)))
+
+
+class ReducedFunctional:
+    """Φ(x) = ½ Σ_surfaces Σ_v |d(v + u(v; x))|², u solving K(E) u = F(f). Collective.
+
+    Args:
+        forward: The forward problem (owns K_j and the kept factorization).
+        targets: Moving-surface name → target surface (exact mode) or distance map.
+    """
+
+    def __init__(self, forward: ForwardProblem,
+                 targets: Mapping[str, TargetSurface | DistanceMap]) -> None:
+        check_targets(list(forward.surfaces), targets)
+        self.fp = forward
+        self.targets = dict(targets)
+        subs = forward.scene.subdomains
+        self._free = np.array([i for i, s in enumerate(subs) if not s.reference], dtype=int)
+        self.E_names = [subs[i].name for i in self._free]
+        self.n_E = len(self._free)
+        self.n_F = forward.n_force_controls
+        if self.n_F == 0 and self.n_E == 0:
+            raise SceneError("reduced functional: the scene has no controls")
+        self.force_node_ids = forward.forces.node_ids
+        self._Qf = self._force_rigid_basis() if forward.floating else None
+        fixed = forward.fixed_blocks
+        self._fixed_owned = fixed[fixed < forward.V.dofmap.index_map.size_local]
+        self._last: Evaluation | None = None
+        self._last_grad: tuple[np.ndarray, np.ndarray] | None = None
+        self.n_forward = 0
+        self.n_adjoint = 0
+
+    # --- layout ---------------------------------------------------------------------------------
+    @property
+    def size(self) -> int:
+        return self.n_E + self.n_F
+
+    @property
+    def E_slice(self) -> slice:
+        return slice(0, self.n_E)
+
+    @property
+    def F_slice(self) -> slice:
+        return slice(self.n_E, self.n_E + self.n_F)
+
+    def layout(self) -> dict[str, object]:
+        """The control vector layout, explicitly."""
+        return {"E": {"slice": [0, self.n_E], "subdomains": self.E_names},
+                "F": {"slice": [self.n_E, self.size], "node_ids": self.force_node_ids.tolist(),
+                      "components": "xyz per node, nodes in node-id order"}}
+
+    def join(self, E_free: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Control vector from free moduli and forces."""
+        return np.concatenate([np.asarray(E_free, float).ravel(), np.asarray(f, float).ravel()])
+
+    def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(E of all subdomains in scene order, nodal forces)."""
+        x = np.asarray(x, dtype=float)
+        if x.shape != (self.size,):
+            raise SceneError(f"control vector: expected shape ({self.size},), got {x.shape}")
+        E = self.fp.E.copy() if self.n_E == 0 else self._full_E(x[self.E_slice])
+        return E, x[self.F_slice]
+
+    def _full_E(self, E_free: np.ndarray) -> np.ndarray:
+        E = np.array([s.E for s in self.fp.scene.subdomains], dtype=float)
+        E[self._free] = E_free
+        return E
+
+    def initial_controls(self, f: np.ndarray | None = None) -> np.ndarray:
+        """Controls with the scene's E and forces ``f`` (default zero)."""
+        E0 = np.array([self.fp.scene.subdomains[i].E for i in self._free])
+        return self.join(E0, np.zeros(self.n_F) if f is None else f)
+
+    # --- floating scenes ------------------------------------------------------------------------
+    def _force_rigid_basis(self) -> np.ndarray:
+        X = self.fp.forces.coords
+        if len(X) == 0:
+            return np.zeros((0, 0))
+        X = X - X.mean(axis=0)
+        n = len(X)
+        R = np.zeros((n, 3, 6))
+        for i in range(3):
+            R[:, i, i] = 1.0
+        R[:, 0, 3], R[:, 1, 3] = -X[:, 1], X[:, 0]
+        R[:, 1, 4], R[:, 2, 4] = -X[:, 2], X[:, 1]
+        R[:, 2, 5], R[:, 0, 5] = -X[:, 0], X[:, 2]
+        Q, _ = np.linalg.qr(R.reshape(3 * n, 6))
+        return Q
+
+    def project_forces(self, f: np.ndarray) -> np.ndarray:
+        """The equilibrated part P_f f of nodal forces (identity for non-floating scenes)."""
+        f = np.asarray(f, dtype=float)
+        if self._Qf is None or self._Qf.size == 0:
+            return f
+        return f - self._Qf @ (self._Qf.T @ f)
+
+    # --- evaluation -----------------------------------------------------------------------------
+    def evaluate(self, x: np.ndarray) -> Evaluation:
+        """Forward solve and misfit at x (cached for the last x). Collective."""
+        x = np.asarray(x, dtype=float)
+        if self._last is not None and np.array_equal(self._last.x, x):
+            return self._last
+        E, f = self.split(x)
+        if not np.array_equal(E, self.fp.E):
+            self.fp.set_E(E)
+        fp = self.fp
+        b = fp.force_vector(self.project_forces(f))
+        u = fp.solve(b)
+        b.destroy()
+        g = fp.K.createVecLeft()
+        garr = np.zeros(g.getLocalSize())
+        uarr = u.getArray(readonly=True).reshape(-1, 3)
+        g3 = garr.reshape(-1, 3)
+        phi_local = 0.0
+        surface_phi = {}
+        n_vertices = 0
+        for name, nodes in fp.surfaces.items():
+            P = nodes.local_coords() + uarr[nodes.blocks]
+            d, gd = residuals(P, self.targets[name])
+            phi_s = fp.comm.allreduce(0.5 * float(np.sum(d * d)), op=MPI.SUM)
+            surface_phi[name] = phi_s
+            phi_local += phi_s
+            n_vertices += nodes.size
+            np.add.at(g3, nodes.blocks, gd)
+        g3[self._fixed_owned] = 0.0  # fixed vertices do not move
+        g.setArray(garr)
+        if self._last is not None:
+            self._last.u.destroy()
+            self._last.g.destroy()
+        self._last = Evaluation(x=x.copy(), phi=float(phi_local), u=u, g=g,
+                                surface_phi=surface_phi, n_vertices=n_vertices)
+        self.n_forward += 1
+        return self._last
+
+    def __call__(self, x: np.ndarray) -> float:
+        """Φ(x). Collective."""
+        return self.evaluate(x).phi
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        """∇Φ(x) from one adjoint solve on the kept factorization. Collective."""
+        x = np.asarray(x, dtype=float)
+        if self._last_grad is not None and np.array_equal(self._last_grad[0], x):
+            return self._last_grad[1].copy()
+        ev = self.evaluate(x)
+        fp = self.fp
+        lam = fp.solve(ev.g, project=True)
+        self.n_adjoint += 1
+        grad = np.zeros(self.size)
+        if self.n_E:
+            y = fp.K.createVecLeft()
+            for k, j in enumerate(self._free):
+                fp.K_j[j].mult(ev.u, y)
+                grad[k] = -lam.dot(y)
+            y.destroy()
+        if self.n_F:
+            grad[self.F_slice] = self.project_forces(fp.restrict_to_forces(lam))
+        lam.destroy()
+        self._last_grad = (x.copy(), grad)
+        return grad.copy()
+
+    def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """(Φ, ∇Φ) with one forward and one adjoint solve. Collective."""
+        return self(x), self.gradient(x)
+
+    def rms(self, x: np.ndarray) -> float:
+        """RMS surface distance at x. Collective."""
+        return self.evaluate(x).rms
+
+    def displacement(self, x: np.ndarray) -> PETSc.Vec:
+        """The displacement at x (a copy). Collective."""
+        return self.evaluate(x).u.copy()

@@ -161,6 +161,7 @@ class ForwardProblem:
         self.floating = scene.is_floating
         self.stats = Stats()
         self._triangles: dict[str, np.ndarray] = {}
+        self._boundary_nodes: dict[str, NodeSet] = {}
 
         # constraints: only on fixed boundaries
         fixed_tags = [b.tag for b in scene.boundaries_with("fixed")]
@@ -443,12 +444,24 @@ class ForwardProblem:
         return x
 
     # --- prescribed displacements ---------------------------------------------------------------
-    def solve_prescribed(self, displacement: Mapping[str, Callable[[np.ndarray], np.ndarray]],
+    def boundary_nodes(self, name: str) -> NodeSet:
+        """The vertices of a boundary (any role), in node-id order. Collective."""
+        if name in self.surfaces:
+            return self.surfaces[name]
+        if name not in self._boundary_nodes:
+            bnd = self.scene.boundary(name)
+            self._boundary_nodes[name] = node_set(self.V, self.meshdata.facet_tags, [bnd.tag],
+                                                  name=name, node_ids=self._node_ids)
+        return self._boundary_nodes[name]
+
+    def solve_prescribed(self, displacement: Mapping[str, Callable[[np.ndarray], np.ndarray]
+                                                     | np.ndarray],
                          f: np.ndarray | None = None) -> tuple[PETSc.Vec, np.ndarray]:
         """Solve with u prescribed on some boundaries (plus the fixed ones). Collective.
 
         Args:
-            displacement: boundary name → callable mapping coordinates (3, n) to values (3, n).
+            displacement: boundary name → callable mapping coordinates (3, n) to values
+                (3, n), or an (N, 3) array of values at ``boundary_nodes(name)``.
             f: Optional nodal forces on the remaining force nodes.
 
         Returns:
@@ -458,10 +471,19 @@ class ForwardProblem:
         if not displacement:
             raise LoadError("solve_prescribed: no boundary given")
         bcs = list(self.bcs)
-        for name, fn in displacement.items():
+        for name, value in displacement.items():
             bnd = self.scene.boundary(name)
             g = dolfinx.fem.Function(self.V)
-            g.interpolate(fn)
+            if callable(value):
+                g.interpolate(value)
+            else:
+                nodes = self.boundary_nodes(name)
+                value = np.asarray(value, dtype=float)
+                if value.shape != (nodes.size, 3):
+                    raise LoadError(f"prescribed displacement on {name!r}: expected shape "
+                                    f"({nodes.size}, 3) in node-id order, got {value.shape}")
+                nodes.scatter_into(g.x.array[:3 * self.V.dofmap.index_map.size_local], value)
+                g.x.scatter_forward()
             dofs = boundary_blocks(self.V, self.meshdata.facet_tags, [bnd.tag])
             bcs.append(dolfinx.fem.dirichletbc(g, dofs))
         A = dolfinx.fem.petsc.create_matrix(self._a)

@@ -28,8 +28,9 @@ from scipy.spatial import cKDTree
 
 from femreg_fenicsx.exceptions import TargetError
 
-__all__ = ["DistanceMap", "TargetSurface", "closest_points", "point_triangle_closest",
-           "sphere_target", "target_from_displacement", "closest_point_backend"]
+__all__ = ["DistanceMap", "TargetSurface", "check_targets", "closest_point_backend",
+           "closest_points", "point_triangle_closest", "residual_jacobian", "residuals",
+           "sphere_target", "target_from_displacement"]
 
 log = logging.getLogger(__name__)
 
@@ -340,6 +341,18 @@ def residuals(P: np.ndarray, target: TargetSurface | DistanceMap) -> tuple[np.nd
     C, _ = closest_points(P, target)
     d = P - C
     return d, d
+
+
+def residual_jacobian(P: np.ndarray, target: TargetSurface | DistanceMap) -> np.ndarray:
+    """∂d/∂P (n, 3, 3) for Gauss–Newton estimates: n nᵀ with the normal of the closest
+    target triangle (exact mode), or the interpolant's Jacobian (map mode)."""
+    if isinstance(target, DistanceMap):
+        return target(P)[1]
+    _, I = closest_points(P, target)
+    V, F = target.vertices, target.triangles[I]
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    return n[:, :, None] * n[:, None, :]
 
 
 def check_targets(surface_names: Sequence[str],

@@ -34,7 +34,8 @@ import numpy as np
 
 from femreg_fenicsx.exceptions import SceneError
 from femreg_fenicsx.forward import ForwardProblem
-from femreg_fenicsx.misfit import DistanceMap, TargetSurface, check_targets, residuals
+from femreg_fenicsx.misfit import (DistanceMap, TargetSurface, check_targets, residual_jacobian,
+                                  residuals)
 
 __all__ = ["Evaluation", "ReducedFunctional"]
 
@@ -168,7 +169,7 @@ class ReducedFunctional:
         garr = np.zeros(g.getLocalSize())
         uarr = u.getArray(readonly=True).reshape(-1, 3)
         g3 = garr.reshape(-1, 3)
-        phi_local = 0.0
+        phi = 0.0
         surface_phi = {}
         n_vertices = 0
         for name, nodes in fp.surfaces.items():
@@ -176,7 +177,7 @@ class ReducedFunctional:
             d, gd = residuals(P, self.targets[name])
             phi_s = fp.comm.allreduce(0.5 * float(np.sum(d * d)), op=MPI.SUM)
             surface_phi[name] = phi_s
-            phi_local += phi_s
+            phi += phi_s
             n_vertices += nodes.size
             np.add.at(g3, nodes.blocks, gd)
         g3[self._fixed_owned] = 0.0  # fixed vertices do not move
@@ -184,7 +185,7 @@ class ReducedFunctional:
         if self._last is not None:
             self._last.u.destroy()
             self._last.g.destroy()
-        self._last = Evaluation(x=x.copy(), phi=float(phi_local), u=u, g=g,
+        self._last = Evaluation(x=x.copy(), phi=float(phi), u=u, g=g,
                                 surface_phi=surface_phi, n_vertices=n_vertices)
         self.n_forward += 1
         return self._last
@@ -214,6 +215,37 @@ class ReducedFunctional:
         lam.destroy()
         self._last_grad = (x.copy(), grad)
         return grad.copy()
+
+    def lnE_gauss_newton_steps(self, x: np.ndarray) -> np.ndarray:
+        """Gauss–Newton estimate of the step in ln E_j (F held fixed), per free subdomain.
+
+        |E_j ∂Φ/∂E_j| / Σ_v |(∂d/∂p) ∂u_v/∂ln E_j|², with ∂u/∂ln E_j = −E_j K⁺ K_j u (one
+        re-solve per free subdomain). A scale-aware measure of how far E still is from
+        stationarity: 1e-4 means E would change by about 0.01 %. Collective.
+        """
+        ev = self.evaluate(x)
+        grad = self.gradient(x)
+        fp = self.fp
+        E, _ = self.split(x)
+        steps = np.zeros(self.n_E)
+        jac = {name: residual_jacobian(
+            nodes.local_coords() + ev.u.getArray(readonly=True).reshape(-1, 3)[nodes.blocks],
+            self.targets[name]) for name, nodes in fp.surfaces.items()}
+        y = fp.K.createVecLeft()
+        for k, j in enumerate(self._free):
+            fp.K_j[j].mult(ev.u, y)
+            y.scale(-E[j])
+            du = fp.solve(y, project=True)
+            darr = du.getArray(readonly=True).reshape(-1, 3)
+            h_local = 0.0
+            for name, nodes in fp.surfaces.items():
+                r = np.einsum("nij,nj->ni", jac[name], darr[nodes.blocks])
+                h_local += float(np.sum(r * r))
+            du.destroy()
+            h = fp.comm.allreduce(h_local, op=MPI.SUM)
+            steps[k] = abs(E[j] * grad[k]) / h if h > 0 else np.inf
+        y.destroy()
+        return steps
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """(Φ, ∇Φ) with one forward and one adjoint solve. Collective."""

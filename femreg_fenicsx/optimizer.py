@@ -1,0 +1,410 @@
+"""Joint estimation of Young's moduli and boundary forces with scipy's L-BFGS-B.
+
+Two modes over the :class:`~femreg_fenicsx.reduced.ReducedFunctional`:
+
+* ``"joint"`` (default): both blocks at once in scaled variables z = [ln E, f / s], with s
+  the RMS of the initial forces. This removes the ~1000× gap between |∂Φ/∂E| and |∂Φ/∂F|
+  that motivated the paper's alternation.
+* ``"alternating"`` (the paper's): an F block then an E block, ``block_iterations`` L-BFGS-B
+  iterations each, in the raw variables, repeated.
+
+Initial forces follow the paper's section 3.5: each force node is moved onto its target by
+the distance field (a Dirichlet condition), the problem is solved with the initial E, and the
+reaction forces K u at those nodes are the initial F. The optional two-trial scheme restarts
+from the recovered E with fresh initial forces.
+
+Stopping: ``"paper"``: |∂Φ/∂E| < 1e-7 |E| and |∂Φ/∂F| < 1e-4 |F|. ``"scaled"`` (default):
+|∂Φ/∂F| < 1e-4 |F| and the Gauss–Newton step in ln E below ``lnE_step_tol`` for every free
+subdomain (scale-aware: it does not lose meaning when E is large and Φ insensitive to it).
+Either way a run also stops when no descent direction is found or after
+``max_iterations``.
+
+Every accepted iterate is recorded and written as it goes (``history.jsonl`` and an atomic
+``state.npz`` checkpoint), so a killed run keeps all finished iterations and
+``resume=True`` continues from the last one (with a fresh L-BFGS memory).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from mpi4py import MPI
+
+import numpy as np
+import scipy.optimize
+
+from femreg_fenicsx.exceptions import FemregError, SceneError
+from femreg_fenicsx.misfit import residuals
+from femreg_fenicsx.reduced import ReducedFunctional
+
+__all__ = ["EstimateOptions", "EstimationResult", "estimate", "initial_forces"]
+
+log = logging.getLogger(__name__)
+
+MODES = ("joint", "alternating")
+STOPPING = ("scaled", "paper")
+
+
+@dataclasses.dataclass(kw_only=True)
+class EstimateOptions:
+    """Settings of :func:`estimate` (validated on construction)."""
+
+    mode: str = "joint"
+    block_iterations: int = 5
+    max_iterations: int = 300
+    two_trial: bool = False
+    stopping: str = "scaled"
+    e_gradient_tol: float = 1e-7
+    f_gradient_tol: float = 1e-4
+    lnE_step_tol: float = 1e-5
+    E_min_ratio: float = 1e-6
+    maxcor: int = 20
+    initial_forces: str = "dirichlet"
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise SceneError(f"mode = {self.mode!r}, expected one of {MODES}")
+        if self.stopping not in STOPPING:
+            raise SceneError(f"stopping = {self.stopping!r}, expected one of {STOPPING}")
+        if self.initial_forces not in ("dirichlet", "zero"):
+            raise SceneError(f"initial_forces = {self.initial_forces!r}, expected 'dirichlet' or 'zero'")
+        for name in ("block_iterations", "max_iterations", "maxcor"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise SceneError(f"{name} = {v!r}, expected a positive integer")
+        for name in ("e_gradient_tol", "f_gradient_tol", "lnE_step_tol", "E_min_ratio"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and v > 0 and math.isfinite(v)):
+                raise SceneError(f"{name} = {v!r}, expected a positive number")
+
+
+@dataclasses.dataclass
+class EstimationResult:
+    """What :func:`estimate` found."""
+
+    E: dict[str, float]
+    E_ratio: dict[str, float]
+    x: np.ndarray
+    phi: float
+    rms_error: float
+    iterations: int
+    reason: str
+    history: list[dict[str, Any]]
+    timings: dict[str, float]
+    trials: list[dict[str, Any]]
+
+    def as_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d.pop("x")
+        return d
+
+
+class _Stop(Exception):
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+# --- initial forces ---------------------------------------------------------------------------
+
+def initial_forces(rf: ReducedFunctional, E: np.ndarray | None = None) -> np.ndarray:
+    """The paper's initial guess: reactions of a Dirichlet solve that moves every force node
+    onto its target. Uses the free E ``E`` (default: the scene's). Collective."""
+    fp = rf.fp
+    x_E = rf.initial_controls()[rf.E_slice] if E is None else np.asarray(E, float)
+    E_full, _ = rf.split(rf.join(x_E, np.zeros(rf.n_F)))
+    fp.set_E(E_full)
+    prescribed = {}
+    for bnd in fp.scene.boundaries_with("force"):
+        if bnd.name not in rf.targets:
+            raise FemregError(f"initial forces: force boundary {bnd.name!r} has no target to "
+                              "move onto (make it a moving surface with a target, or use "
+                              "initial_forces='zero')")
+        nodes = fp.boundary_nodes(bnd.name)
+        d, _ = residuals(nodes.coords, rf.targets[bnd.name])
+        prescribed[bnd.name] = -d
+    u, reactions = fp.solve_prescribed(prescribed)
+    u.destroy()
+    return rf.project_forces(reactions)
+
+
+# --- history on disk --------------------------------------------------------------------------
+
+class _Recorder:
+    """History in memory, appended to ``history.jsonl`` and checkpointed to ``state.npz``."""
+
+    def __init__(self, outdir: Path | None, comm: MPI.Comm, resume: bool) -> None:
+        self.outdir = outdir
+        self.comm = comm
+        self.records: list[dict[str, Any]] = []
+        self.state: dict[str, Any] | None = None
+        if outdir is None:
+            return
+        self.hist_path = outdir / "history.jsonl"
+        self.state_path = outdir / "state.npz"
+        if resume:
+            ok = comm.bcast(self.state_path.is_file() if comm.rank == 0 else None, root=0)
+            if not ok:
+                raise FemregError(f"--resume: no checkpoint {str(self.state_path)!r}")
+            if comm.rank == 0:
+                with np.load(self.state_path, allow_pickle=False) as z:
+                    state = {k: z[k] for k in z.files}
+                lines = self.hist_path.read_text().splitlines() if self.hist_path.is_file() else []
+                records = [json.loads(line) for line in lines if line.strip()]
+            else:
+                state, records = None, None
+            self.state = comm.bcast(state, root=0)
+            n = int(self.state["iteration"])
+            self.records = [r for r in comm.bcast(records, root=0) if r["iteration"] <= n]
+            if comm.rank == 0:  # drop records written after the last checkpoint
+                self._rewrite()
+        elif comm.rank == 0:
+            outdir.mkdir(parents=True, exist_ok=True)
+            self.hist_path.write_text("")
+            if self.state_path.exists():
+                self.state_path.unlink()
+        comm.Barrier()
+
+    def _rewrite(self) -> None:
+        tmp = self.hist_path.with_suffix(".jsonl.tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in self.records))
+        tmp.replace(self.hist_path)
+
+    def add(self, record: dict[str, Any], x: np.ndarray, extra: dict[str, Any]) -> None:
+        self.records.append(record)
+        if self.outdir is None or self.comm.rank != 0:
+            return
+        with open(self.hist_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        tmp = self.outdir / f".state.{os.getpid()}.npz"
+        np.savez(tmp, x=x, iteration=record["iteration"], **extra)
+        tmp.replace(self.state_path)
+
+
+# --- scaled variables -------------------------------------------------------------------------
+
+class _Variables:
+    """Map between controls x = [E, f] and optimizer variables z of a block."""
+
+    def __init__(self, rf: ReducedFunctional, block: str, scaled: bool, s: float) -> None:
+        self.rf, self.block, self.scaled, self.s = rf, block, scaled, s
+        E_sl, F_sl = rf.E_slice, rf.F_slice
+        self.idx = np.r_[np.arange(E_sl.start, E_sl.stop) if block in ("E", "EF") else [],
+                         np.arange(F_sl.start, F_sl.stop) if block in ("F", "EF") else []
+                         ].astype(int)
+        self.is_E = self.idx < rf.n_E
+
+    def z_of(self, x: np.ndarray) -> np.ndarray:
+        z = x[self.idx].copy()
+        if self.scaled:
+            z[self.is_E] = np.log(z[self.is_E])
+            z[~self.is_E] /= self.s
+        return z
+
+    def x_of(self, z: np.ndarray, x_base: np.ndarray) -> np.ndarray:
+        x = x_base.copy()
+        v = np.asarray(z, dtype=float).copy()
+        if self.scaled:
+            v[self.is_E] = np.exp(v[self.is_E])
+            v[~self.is_E] *= self.s
+        x[self.idx] = v
+        return x
+
+    def grad_z(self, x: np.ndarray, gx: np.ndarray) -> np.ndarray:
+        g = gx[self.idx].copy()
+        if self.scaled:
+            g[self.is_E] *= x[self.idx][self.is_E]
+            g[~self.is_E] *= self.s
+        return g
+
+    def bounds(self, E_min: float) -> list[tuple[float | None, float | None]]:
+        lo = math.log(E_min) if self.scaled else E_min
+        return [(lo, None) if e else (None, None) for e in self.is_E]
+
+
+# --- the driver -------------------------------------------------------------------------------
+
+def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
+             outdir: Path | str | None = None, resume: bool = False,
+             x0: np.ndarray | None = None,
+             on_iteration: Callable[[dict[str, Any]], None] | None = None) -> EstimationResult:
+    """Estimate E (free subdomains) and nodal forces by minimizing Φ. Collective.
+
+    Args:
+        rf: The reduced functional (forward problem + targets).
+        options: Settings (defaults: joint mode, scaled stopping).
+        outdir: Where history and checkpoints are written as the run goes.
+        resume: Continue from ``outdir``'s checkpoint.
+        x0: Initial controls (default: scene E and the paper's initial forces).
+        on_iteration: Called with each iteration record (e.g. a progress display).
+    """
+    opts = options or EstimateOptions()
+    comm = rf.fp.comm
+    out = Path(outdir) if outdir is not None else None
+    rec = _Recorder(out, comm, resume)
+    t_start = time.perf_counter()
+    E_ref = rf.fp.scene.reference.E
+    E_min = opts.E_min_ratio * E_ref
+    n_trials = 2 if opts.two_trial else 1
+    trials: list[dict[str, Any]] = []
+    counter = {"it": 0, "elapsed0": 0.0}
+
+    start_trial = 0
+    x_start = None
+    if rec.state is not None:
+        st = rec.state
+        counter["it"] = int(st["iteration"])
+        counter["elapsed0"] = float(st["elapsed"])
+        start_trial = int(st["trial"])
+        x_start = np.asarray(st["x"], dtype=float)
+        trials = json.loads(str(st["trials"]))
+        log.info("resuming at iteration %d (trial %d)", counter["it"], start_trial + 1)
+
+    x = None
+    reason = "not started"
+    for trial in range(start_trial, n_trials):
+        t_trial = time.perf_counter()
+        it_trial0 = counter["it"]
+        if x_start is not None and trial == start_trial:
+            x = x_start
+        elif trial == 0 and x0 is not None:
+            x = np.asarray(x0, dtype=float).copy()
+        else:
+            E_init = None if trial == 0 else x[rf.E_slice]
+            f0 = (initial_forces(rf, E_init) if opts.initial_forces == "dirichlet"
+                  else np.zeros(rf.n_F))
+            E0 = rf.initial_controls()[rf.E_slice] if E_init is None else E_init
+            x = rf.join(E0, f0)
+        x, reason = _one_trial(rf, opts, x, trial, rec, counter, t_start, E_min, trials,
+                               on_iteration)
+        trials.append({"trial": trial + 1, "E": _E_dict(rf, x), "iterations":
+                       counter["it"] - it_trial0, "reason": reason,
+                       "seconds": time.perf_counter() - t_trial})
+    ev = rf.evaluate(x)
+    E_all, _ = rf.split(x)
+    E = {s.name: float(e) for s, e in zip(rf.fp.scene.subdomains, E_all)}
+    return EstimationResult(
+        E=E, E_ratio={k: v / E_ref for k, v in E.items()}, x=x, phi=ev.phi,
+        rms_error=ev.rms, iterations=counter["it"], reason=reason, history=rec.records,
+        timings={"total_s": counter["elapsed0"] + time.perf_counter() - t_start,
+                 **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,
+                 "adjoint_solves": rf.n_adjoint},
+        trials=trials)
+
+
+def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:
+    E_all, _ = rf.split(x)
+    return {s.name: float(e) for s, e in zip(rf.fp.scene.subdomains, E_all)}
+
+
+def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray,
+               g: np.ndarray) -> bool:
+    gE, gF = g[rf.E_slice], g[rf.F_slice]
+    f = x[rf.F_slice]
+    f_ok = rf.n_F == 0 or np.linalg.norm(gF) < opts.f_gradient_tol * np.linalg.norm(f)
+    if rf.n_E == 0:
+        return bool(f_ok)
+    if opts.stopping == "paper":
+        return bool(f_ok and np.linalg.norm(gE) < opts.e_gradient_tol * np.linalg.norm(x[rf.E_slice]))
+    if not f_ok:
+        return False
+    return bool(np.all(rf.lnE_gauss_newton_steps(x) < opts.lnE_step_tol))
+
+
+def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, trial: int,
+               rec: _Recorder, counter: dict[str, Any], t_start: float, E_min: float,
+               trials: list[dict[str, Any]],
+               on_iteration: Callable[[dict[str, Any]], None] | None) -> tuple[np.ndarray, str]:
+    f = x[rf.F_slice]
+    s = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
+    if opts.mode == "joint":
+        blocks = ["EF"]
+    else:
+        blocks = [b for b in ("F", "E") if (b == "F" and rf.n_F) or (b == "E" and rf.n_E)]
+    scaled = opts.mode == "joint"
+
+    def record(xk: np.ndarray, block: str, advance: bool = True) -> None:
+        phi, g = rf.value_and_gradient(xk)
+        counter["it"] += int(advance)
+        E = _E_dict(rf, xk)
+        E_ref = rf.fp.scene.reference.E
+        r = {"iteration": counter["it"], "trial": trial + 1, "block": block, "phi": phi,
+             "grad_E_norm": float(np.linalg.norm(g[rf.E_slice])),
+             "grad_F_norm": float(np.linalg.norm(g[rf.F_slice])),
+             "F_norm": float(np.linalg.norm(xk[rf.F_slice])),
+             "E": E, "E_ratio": {k: v / E_ref for k, v in E.items()},
+             "rms_error": rf.rms(xk),
+             "wall_s": counter["elapsed0"] + time.perf_counter() - t_start}
+        rec.add(r, xk, {"trial": trial, "elapsed": r["wall_s"],
+                        "trials": json.dumps(trials)})
+        log.info("it %4d %s  phi %.6e  rms %.3e  |dE| %.2e  |dF| %.2e  E %s", r["iteration"],
+                 block, phi, r["rms_error"], r["grad_E_norm"], r["grad_F_norm"],
+                 ", ".join(f"{k}={v:.6g}" for k, v in E.items()))
+        if on_iteration is not None:
+            on_iteration(r)
+
+    def run_block(block: str, x_base: np.ndarray, maxiter: int) -> tuple[np.ndarray, int, str]:
+        var = _Variables(rf, block, scaled, s)
+        state = {"x": x_base.copy(), "n": 0}
+
+        def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+            xz = var.x_of(z, x_base)
+            phi, g = rf.value_and_gradient(xz)
+            return phi, var.grad_z(xz, g)
+
+        def callback(zk: np.ndarray, *args: Any) -> None:
+            xk = var.x_of(zk, x_base)
+            state["x"], state["n"] = xk, state["n"] + 1
+            record(xk, block)
+            if _converged(rf, opts, xk, rf.gradient(xk)):
+                raise _Stop("converged")
+            if counter["it"] >= opts.max_iterations:
+                raise _Stop("max_iterations")
+
+        try:
+            res = scipy.optimize.minimize(
+                fun, var.z_of(x_base), jac=True, method="L-BFGS-B", bounds=var.bounds(E_min),
+                callback=callback,
+                options={"maxiter": maxiter, "maxcor": opts.maxcor, "ftol": 0.0, "gtol": 0.0,
+                         "maxls": 50, "maxfun": 20 * maxiter + 50})
+            msg = str(res.message)
+            if isinstance(res.message, bytes):
+                msg = res.message.decode()
+            if "ABNORMAL" in msg.upper():
+                msg = "no descent direction"
+            elif state["n"] >= maxiter:
+                msg = "block done"
+            return state["x"], state["n"], msg
+        except _Stop as stop:
+            return state["x"], state["n"], stop.reason
+
+    if not (rec.records and rec.records[-1]["trial"] == trial + 1):
+        record(x, "initial", advance=False)  # the starting point of a trial
+    if _converged(rf, opts, x, rf.gradient(x)):
+        return x, "converged"
+    stalls = 0
+    while True:
+        for block in blocks:
+            remaining = opts.max_iterations - counter["it"]
+            if remaining <= 0:
+                return x, "max_iterations"
+            maxiter = remaining if opts.mode == "joint" else min(opts.block_iterations, remaining)
+            phi_before = rf(x)
+            x, n, msg = run_block(block, x, maxiter)
+            if msg in ("converged", "max_iterations"):
+                return x, msg
+            if opts.mode == "joint":
+                return x, msg
+            stalls = stalls + 1 if (n == 0 or rf(x) >= phi_before) else 0
+            if stalls >= len(blocks):
+                return x, "no descent direction"

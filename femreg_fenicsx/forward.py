@@ -39,7 +39,7 @@ from femreg_fenicsx.nodes import (NodeSet, block_node_ids, boundary_blocks, node
                                   surface_triangles)
 from femreg_fenicsx.scene import Scene
 
-__all__ = ["ForwardProblem", "SOLVERS", "rigid_body_modes"]
+__all__ = ["DirichletToNeumann", "ForwardProblem", "SOLVERS", "rigid_body_modes"]
 
 log = logging.getLogger(__name__)
 
@@ -509,6 +509,10 @@ class ForwardProblem:
             obj.destroy()
         return x, reactions
 
+    def dirichlet_to_neumann(self) -> DirichletToNeumann:
+        """The Dirichlet-to-Neumann map of the force nodes at the current E. Collective."""
+        return DirichletToNeumann(self)
+
     # --- output ---------------------------------------------------------------------------------
     def to_function(self, x: PETSc.Vec, name: str = "u") -> dolfinx.fem.Function:
         """A DOLFINx Function holding x (ghosts updated). Collective."""
@@ -545,4 +549,60 @@ class ForwardProblem:
         if self._krylov is not None:
             objs.append(self._krylov)
         for obj in objs:
+            obj.destroy()
+
+
+class DirichletToNeumann:
+    """f = S w: the nodal forces at the force nodes that hold them at displacement w.
+
+    S = K_ff − K_fi K_ii⁻¹ K_if (Schur complement of K(E₀) onto the force dofs, E₀ the E at
+    construction) is symmetric positive semi-definite; its kept factorization of K_ii makes
+    an application cost one triangular solve. Used to precondition force estimation:
+    forces parametrized by the boundary displacement w they produce. Collective.
+    """
+
+    def __init__(self, fp: ForwardProblem) -> None:
+        self.fp = fp
+        self.E0 = fp.E
+        self.K0 = fp.K.copy()
+        im = fp.V.dofmap.index_map
+        first = im.local_range[0]
+        blocks = fp.forces.blocks
+        self._rows = np.concatenate([3 * blocks + c for c in range(3)]).astype(np.int32)
+        rows_global = np.concatenate([3 * (first + blocks) + c for c in range(3)]).astype(np.int32)
+        self.KD = fp.K.copy()
+        self.KD.zeroRowsColumns(rows_global, diag=1.0)
+        self.ksp = fp._make_ksp(dict(SOLVERS["mumps"]), fp._prefix + "dtn_")
+        self.ksp.setOperators(self.KD)
+        self.ksp.setUp()
+        self._w = self.K0.createVecLeft()
+        self._r = self.K0.createVecLeft()
+        self._u = self.K0.createVecLeft()
+
+    def apply(self, w: np.ndarray) -> np.ndarray:
+        """f = S w for a global force-node displacement vector w (3 N_force,)."""
+        fp = self.fp
+        fp.force_vector(w, self._w)
+        self.K0.mult(self._w, self._r)
+        b = self._r
+        b.scale(-1.0)
+        arr = b.getArray()
+        arr[self._rows] = self._w.getArray(readonly=True)[self._rows]
+        self.ksp.solve(b, self._u)
+        self.K0.mult(self._u, self._r)
+        return fp.restrict_to_forces(self._r)
+
+    def displacement_of(self, f: np.ndarray) -> np.ndarray:
+        """A w with S w = f: the force-node displacement of K(E₀) u = f (E₀ must be current)."""
+        fp = self.fp
+        if not np.array_equal(fp.E, self.E0):
+            raise SolverError("DirichletToNeumann.displacement_of needs the forward problem at "
+                              f"E0 = {self.E0}, it is at {fp.E}")
+        u = fp.solve_forces(f, project=True)
+        w = fp.restrict_to_forces(u)
+        u.destroy()
+        return w
+
+    def destroy(self) -> None:
+        for obj in (self.K0, self.KD, self.ksp, self._w, self._r, self._u):
             obj.destroy()

@@ -13,9 +13,12 @@ the distance field (a Dirichlet condition), the problem is solved with the initi
 reaction forces K u at those nodes are the initial F. The optional two-trial scheme restarts
 from the recovered E with fresh initial forces.
 
-Stopping: ``"paper"``: |∂Φ/∂E| < 1e-7 |E| and |∂Φ/∂F| < 1e-4 |F|. ``"scaled"`` (default):
-|∂Φ/∂F| < 1e-4 |F| and the Gauss–Newton step in ln E below ``lnE_step_tol`` for every free
-subdomain (scale-aware: it does not lose meaning when E is large and Φ insensitive to it).
+Stopping: ``"paper"``: |∂Φ/∂E| < 1e-7 |E| and |∂Φ/∂F| < 1e-4 |F|. ``"scaled"`` (default),
+every criterion a predicted step relative to its own scale, so none loses meaning when Φ is
+insensitive to a parameter (large E): the Gauss–Newton step in ln E below ``lnE_step_tol``
+for every free subdomain; the displacement the force gradient would still move the force
+nodes by, RMS(S ∂Φ/∂F), below ``f_step_tol`` × the force-node displacement scale; and
+likewise for the rigid translations (with force variables ``"force"`` the paper's F rule).
 Either way a run also stops when no descent direction is found or after
 ``max_iterations``.
 
@@ -42,6 +45,7 @@ import numpy as np
 import scipy.optimize
 
 from femreg_fenicsx.exceptions import FemregError, SceneError
+from femreg_fenicsx.forward import DirichletToNeumann
 from femreg_fenicsx.misfit import residuals
 from femreg_fenicsx.reduced import ReducedFunctional
 
@@ -65,22 +69,28 @@ class EstimateOptions:
     e_gradient_tol: float = 1e-7
     f_gradient_tol: float = 1e-4
     lnE_step_tol: float = 1e-5
+    f_step_tol: float = 1e-4
     E_min_ratio: float = 1e-6
     maxcor: int = 20
     initial_forces: str = "dirichlet"
+    force_variables: str = "displacement"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise SceneError(f"mode = {self.mode!r}, expected one of {MODES}")
         if self.stopping not in STOPPING:
             raise SceneError(f"stopping = {self.stopping!r}, expected one of {STOPPING}")
+        if self.force_variables not in ("displacement", "force"):
+            raise SceneError(f"force_variables = {self.force_variables!r}, expected "
+                             "'displacement' or 'force'")
         if self.initial_forces not in ("dirichlet", "zero"):
             raise SceneError(f"initial_forces = {self.initial_forces!r}, expected 'dirichlet' or 'zero'")
         for name in ("block_iterations", "max_iterations", "maxcor"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise SceneError(f"{name} = {v!r}, expected a positive integer")
-        for name in ("e_gradient_tol", "f_gradient_tol", "lnE_step_tol", "E_min_ratio"):
+        for name in ("e_gradient_tol", "f_gradient_tol", "lnE_step_tol", "f_step_tol",
+                     "E_min_ratio"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and v > 0 and math.isfinite(v)):
                 raise SceneError(f"{name} = {v!r}, expected a positive number")
@@ -194,21 +204,32 @@ class _Recorder:
 # --- scaled variables -------------------------------------------------------------------------
 
 class _Variables:
-    """Map between controls x = [E, f] and optimizer variables z of a block."""
+    """Map between controls x = [E, f, c] and the optimizer variables z of a block.
 
-    def __init__(self, rf: ReducedFunctional, block: str, scaled: bool, s: float) -> None:
-        self.rf, self.block, self.scaled, self.s = rf, block, scaled, s
-        E_sl, F_sl = rf.E_slice, rf.F_slice
-        self.idx = np.r_[np.arange(E_sl.start, E_sl.stop) if block in ("E", "EF") else [],
-                         np.arange(F_sl.start, F_sl.stop) if block in ("F", "EF") else []
-                         ].astype(int)
-        self.is_E = self.idx < rf.n_E
+    Scaled (joint mode): ln E, f / s_f (or w / s_w with f = S w, S the Dirichlet-to-Neumann
+    map of the force nodes at the block's initial E: forces parametrized by the boundary
+    displacement they produce, which makes the force block well conditioned), c / s_c.
+    The F block carries the rigid-body coefficients c too.
+    """
+
+    def __init__(self, rf: ReducedFunctional, block: str, scaled: bool, s_f: float,
+                 s_c: float, dtn: DirichletToNeumann | None = None) -> None:
+        self.rf, self.block, self.scaled, self.dtn = rf, block, scaled, dtn
+        kind = np.array(["E"] * rf.n_E + ["F"] * rf.n_F + ["c"] * rf.n_c)
+        keep = np.isin(kind, ["E"] if block == "E" else (["F", "c"] if block == "F"
+                                                          else ["E", "F", "c"]))
+        self.idx = np.flatnonzero(keep)
+        k = kind[self.idx]
+        self.is_E, self.is_F = k == "E", k == "F"
+        self.scale = np.where(self.is_F, s_f, s_c)
 
     def z_of(self, x: np.ndarray) -> np.ndarray:
         z = x[self.idx].copy()
+        if self.dtn is not None and self.is_F.any():
+            z[self.is_F] = self.dtn.displacement_of(z[self.is_F])
         if self.scaled:
             z[self.is_E] = np.log(z[self.is_E])
-            z[~self.is_E] /= self.s
+            z[~self.is_E] /= self.scale[~self.is_E]
         return z
 
     def x_of(self, z: np.ndarray, x_base: np.ndarray) -> np.ndarray:
@@ -216,15 +237,19 @@ class _Variables:
         v = np.asarray(z, dtype=float).copy()
         if self.scaled:
             v[self.is_E] = np.exp(v[self.is_E])
-            v[~self.is_E] *= self.s
+            v[~self.is_E] *= self.scale[~self.is_E]
+        if self.dtn is not None and self.is_F.any():
+            v[self.is_F] = self.dtn.apply(v[self.is_F])
         x[self.idx] = v
         return x
 
     def grad_z(self, x: np.ndarray, gx: np.ndarray) -> np.ndarray:
         g = gx[self.idx].copy()
+        if self.dtn is not None and self.is_F.any():
+            g[self.is_F] = self.dtn.apply(g[self.is_F])  # S is symmetric
         if self.scaled:
             g[self.is_E] *= x[self.idx][self.is_E]
-            g[~self.is_E] *= self.s
+            g[~self.is_E] *= self.scale[~self.is_E]
         return g
 
     def bounds(self, E_min: float) -> list[tuple[float | None, float | None]]:
@@ -307,17 +332,23 @@ def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:
     return {s.name: float(e) for s, e in zip(rf.fp.scene.subdomains, E_all)}
 
 
-def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray,
-               g: np.ndarray) -> bool:
+def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
+               dtn: DirichletToNeumann | None, s_f: float, s_len: float) -> bool:
+    """The stopping rule (see the module docstring)."""
     gE, gF = g[rf.E_slice], g[rf.F_slice]
     f = x[rf.F_slice]
-    f_ok = rf.n_F == 0 or np.linalg.norm(gF) < opts.f_gradient_tol * np.linalg.norm(f)
-    if rf.n_E == 0:
+    if opts.stopping == "scaled" and dtn is not None:
+        # displacement-parametrized forces: the step they would still move their nodes by
+        f_ok = rf.n_F == 0 or np.sqrt(np.mean(dtn.apply(gF) ** 2)) < opts.f_step_tol * s_f
+    else:
+        f_ok = rf.n_F == 0 or np.linalg.norm(gF) < opts.f_gradient_tol * np.linalg.norm(f)
+    if opts.stopping == "scaled" and rf.n_c:  # translations: Hessian ≈ N_vertices / 3
+        n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
+        f_ok = f_ok and np.max(np.abs(g[rf.c_slice])) * 3.0 / n_v < opts.f_step_tol * s_len
+    if rf.n_E == 0 or not f_ok:
         return bool(f_ok)
     if opts.stopping == "paper":
-        return bool(f_ok and np.linalg.norm(gE) < opts.e_gradient_tol * np.linalg.norm(x[rf.E_slice]))
-    if not f_ok:
-        return False
+        return bool(np.linalg.norm(gE) < opts.e_gradient_tol * np.linalg.norm(x[rf.E_slice]))
     return bool(np.all(rf.lnE_gauss_newton_steps(x) < opts.lnE_step_tol))
 
 
@@ -325,13 +356,29 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                rec: _Recorder, counter: dict[str, Any], t_start: float, E_min: float,
                trials: list[dict[str, Any]],
                on_iteration: Callable[[dict[str, Any]], None] | None) -> tuple[np.ndarray, str]:
+    scaled = opts.mode == "joint"
+    x_rest = x.copy()
+    x_rest[rf.F_slice] = 0.0
+    x_rest[rf.c_slice] = 0.0
+    s_len = rf.rms(x_rest) or 1.0  # lengths on the scale of the initial surface distance
     f = x[rf.F_slice]
-    s = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
+    dtn = None
+    if scaled and rf.n_F and opts.force_variables == "displacement":
+        E_x, _ = rf.split(x)
+        rf.fp.set_E(E_x)
+        dtn = rf.fp.dirichlet_to_neumann()
+        w = dtn.displacement_of(f)
+        s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_c
+    else:
+        s_f = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
+    # a translation moves all N surface vertices: scale it so its curvature (≈ N/3 per unit)
+    # matches that of one force-node displacement component
+    n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
+    s_c = (s_f if dtn is not None else s_len) * math.sqrt(3.0 / max(n_v, 1))
     if opts.mode == "joint":
         blocks = ["EF"]
     else:
         blocks = [b for b in ("F", "E") if (b == "F" and rf.n_F) or (b == "E" and rf.n_E)]
-    scaled = opts.mode == "joint"
 
     def record(xk: np.ndarray, block: str, advance: bool = True) -> None:
         phi, g = rf.value_and_gradient(xk)
@@ -354,7 +401,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             on_iteration(r)
 
     def run_block(block: str, x_base: np.ndarray, maxiter: int) -> tuple[np.ndarray, int, str]:
-        var = _Variables(rf, block, scaled, s)
+        var = _Variables(rf, block, scaled, s_f, s_c, dtn)
         state = {"x": x_base.copy(), "n": 0}
 
         def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
@@ -366,7 +413,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             xk = var.x_of(zk, x_base)
             state["x"], state["n"] = xk, state["n"] + 1
             record(xk, block)
-            if _converged(rf, opts, xk, rf.gradient(xk)):
+            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len):
                 raise _Stop("converged")
             if counter["it"] >= opts.max_iterations:
                 raise _Stop("max_iterations")
@@ -388,23 +435,31 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         except _Stop as stop:
             return state["x"], state["n"], stop.reason
 
-    if not (rec.records and rec.records[-1]["trial"] == trial + 1):
-        record(x, "initial", advance=False)  # the starting point of a trial
-    if _converged(rf, opts, x, rf.gradient(x)):
-        return x, "converged"
-    stalls = 0
-    while True:
-        for block in blocks:
-            remaining = opts.max_iterations - counter["it"]
-            if remaining <= 0:
-                return x, "max_iterations"
-            maxiter = remaining if opts.mode == "joint" else min(opts.block_iterations, remaining)
-            phi_before = rf(x)
-            x, n, msg = run_block(block, x, maxiter)
-            if msg in ("converged", "max_iterations"):
-                return x, msg
-            if opts.mode == "joint":
-                return x, msg
-            stalls = stalls + 1 if (n == 0 or rf(x) >= phi_before) else 0
-            if stalls >= len(blocks):
-                return x, "no descent direction"
+    def _loop() -> tuple[np.ndarray, str]:
+        nonlocal x
+        if not (rec.records and rec.records[-1]["trial"] == trial + 1):
+            record(x, "initial", advance=False)  # the starting point of a trial
+        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len):
+            return x, "converged"
+        stalls = 0
+        while True:
+            for block in blocks:
+                remaining = opts.max_iterations - counter["it"]
+                if remaining <= 0:
+                    return x, "max_iterations"
+                maxiter = remaining if opts.mode == "joint" else min(opts.block_iterations, remaining)
+                phi_before = rf(x)
+                x, n, msg = run_block(block, x, maxiter)
+                if msg in ("converged", "max_iterations"):
+                    return x, msg
+                if opts.mode == "joint":
+                    return x, msg
+                stalls = stalls + 1 if (n == 0 or rf(x) >= phi_before) else 0
+                if stalls >= len(blocks):
+                    return x, "no descent direction"
+
+    try:
+        return _loop()
+    finally:
+        if dtn is not None:
+            dtn.destroy()

@@ -3,12 +3,17 @@
 Controls are one global numpy vector, identical on every rank (so scipy can run
 redundantly on each rank)::
 
-    x = [E_1, …, E_m,  f_1x, f_1y, f_1z,  f_2x, …]
+    x = [E_1, …, E_m,  f_1x, f_1y, f_1z,  f_2x, …,  c_1, …, c_6]
 
 * ``E_i``: Young's moduli of the *free* subdomains, in scene order
   (:attr:`ReducedFunctional.E_names`); the reference subdomain's E is not a control.
 * ``f``: nodal forces, three components per force node, nodes ordered by input node id
   (:attr:`ReducedFunctional.force_node_ids`).
+* ``c`` (floating scenes only): the rigid-body part of u, in length units: translations
+  along x, y, z (``rigid_controls="translations"``, the default), then with ``"all"``
+  rotations about x, y, z about the mesh centroid scaled by the RMS radius L (c = L θ).
+  Rotations are off by default: for round shapes Φ hardly sees them (a rotated sphere is
+  the same sphere), so they are nearly unidentifiable and let the forces drift.
 
 Gradient (K symmetric, one adjoint solve on the forward's factorization):
 ``K λ = g`` with g = ∂Φ/∂u at the moving-surface vertices; then
@@ -18,7 +23,9 @@ Floating scenes: forces act through their equilibrated part, ``F = S P_f f`` wit
 orthogonal projector off the rigid-body modes restricted to the force nodes, and
 u = K⁺F orthogonal to the rigid modes. Φ is then a function of P_f f only and its
 gradient lies in the equilibrated subspace (P_f ∇Φ = ∇Φ), so the optimizer never sees a
-direction that leaves it.
+direction that leaves it. Since K⁺F is orthogonal to the rigid modes while a real target
+motion is not, floating scenes also get rigid-body coefficients c as controls
+(u = K⁺ P F + R c, ∂Φ/∂c = Rᵀ g); otherwise Φ could not reach 0 at the true parameters.
 """
 
 from __future__ import annotations
@@ -37,7 +44,10 @@ from femreg_fenicsx.forward import ForwardProblem
 from femreg_fenicsx.misfit import (DistanceMap, TargetSurface, check_targets, residual_jacobian,
                                   residuals)
 
-__all__ = ["Evaluation", "ReducedFunctional"]
+__all__ = ["Evaluation", "RIGID_CONTROLS", "ReducedFunctional"]
+
+#: rigid-body coefficients that become controls on floating scenes
+RIGID_CONTROLS = {"none": 0, "translations": 3, "all": 6}
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +78,8 @@ class ReducedFunctional:
     """
 
     def __init__(self, forward: ForwardProblem,
-                 targets: Mapping[str, TargetSurface | DistanceMap]) -> None:
+                 targets: Mapping[str, TargetSurface | DistanceMap], *,
+                 rigid_controls: str = "translations") -> None:
         check_targets(list(forward.surfaces), targets)
         self.fp = forward
         self.targets = dict(targets)
@@ -77,6 +88,12 @@ class ReducedFunctional:
         self.E_names = [subs[i].name for i in self._free]
         self.n_E = len(self._free)
         self.n_F = forward.n_force_controls
+        if rigid_controls not in RIGID_CONTROLS:
+            raise SceneError(f"rigid_controls = {rigid_controls!r}, expected one of "
+                             f"{sorted(RIGID_CONTROLS)}")
+        self.rigid_controls = rigid_controls if forward.floating else "none"
+        self.n_c = RIGID_CONTROLS[self.rigid_controls]
+        self._R = self._rigid_modes() if self.n_c else []
         if self.n_F == 0 and self.n_E == 0:
             raise SceneError("reduced functional: the scene has no controls")
         self.force_node_ids = forward.forces.node_ids
@@ -91,7 +108,11 @@ class ReducedFunctional:
     # --- layout ---------------------------------------------------------------------------------
     @property
     def size(self) -> int:
-        return self.n_E + self.n_F
+        return self.n_E + self.n_F + self.n_c
+
+    @property
+    def c_slice(self) -> slice:
+        return slice(self.n_E + self.n_F, self.size)
 
     @property
     def E_slice(self) -> slice:
@@ -105,11 +126,14 @@ class ReducedFunctional:
         """The control vector layout, explicitly."""
         return {"E": {"slice": [0, self.n_E], "subdomains": self.E_names},
                 "F": {"slice": [self.n_E, self.size], "node_ids": self.force_node_ids.tolist(),
-                      "components": "xyz per node, nodes in node-id order"}}
+                      "components": "xyz per node, nodes in node-id order"},
+                "c": {"slice": [self.n_E + self.n_F, self.size],
+                      "modes": ["tx", "ty", "tz", "L*rx", "L*ry", "L*rz"][:self.n_c]}}
 
-    def join(self, E_free: np.ndarray, f: np.ndarray) -> np.ndarray:
-        """Control vector from free moduli and forces."""
-        return np.concatenate([np.asarray(E_free, float).ravel(), np.asarray(f, float).ravel()])
+    def join(self, E_free: np.ndarray, f: np.ndarray, c: np.ndarray | None = None) -> np.ndarray:
+        """Control vector from free moduli, forces and (floating) rigid coefficients."""
+        c = np.zeros(self.n_c) if c is None else np.asarray(c, float).ravel()
+        return np.concatenate([np.asarray(E_free, float).ravel(), np.asarray(f, float).ravel(), c])
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(E of all subdomains in scene order, nodal forces)."""
@@ -130,6 +154,28 @@ class ReducedFunctional:
         return self.join(E0, np.zeros(self.n_F) if f is None else f)
 
     # --- floating scenes ------------------------------------------------------------------------
+    def _rigid_modes(self) -> list[PETSc.Vec]:
+        V = self.fp.V
+        n = V.dofmap.index_map.size_local
+        X = V.tabulate_dof_coordinates()[:n, :3]
+        comm = self.fp.comm
+        N = comm.allreduce(n, op=MPI.SUM)
+        X = X - comm.allreduce(X.sum(axis=0), op=MPI.SUM) / N
+        L = float(np.sqrt(comm.allreduce(float(np.sum(X * X)), op=MPI.SUM) / N))
+        modes = []
+        for k in range(self.n_c):
+            m = np.zeros((n, 3))
+            if k < 3:
+                m[:, k] = 1.0
+            else:
+                axis = np.zeros(3)
+                axis[k - 3] = 1.0
+                m = np.cross(axis, X) / L
+            v = self.fp.K.createVecLeft()
+            v.setArray(m.ravel())
+            modes.append(v)
+        return modes
+
     def _force_rigid_basis(self) -> np.ndarray:
         X = self.fp.forces.coords
         if len(X) == 0:
@@ -165,6 +211,8 @@ class ReducedFunctional:
         b = fp.force_vector(self.project_forces(f))
         u = fp.solve(b)
         b.destroy()
+        for ck, r in zip(x[self.c_slice], self._R):
+            u.axpy(float(ck), r)
         g = fp.K.createVecLeft()
         garr = np.zeros(g.getLocalSize())
         uarr = u.getArray(readonly=True).reshape(-1, 3)
@@ -201,9 +249,11 @@ class ReducedFunctional:
             return self._last_grad[1].copy()
         ev = self.evaluate(x)
         fp = self.fp
+        grad = np.zeros(self.size)
+        for k, r in enumerate(self._R):
+            grad[self.c_slice.start + k] = r.dot(ev.g)
         lam = fp.solve(ev.g, project=True)
         self.n_adjoint += 1
-        grad = np.zeros(self.size)
         if self.n_E:
             y = fp.K.createVecLeft()
             for k, j in enumerate(self._free):

@@ -5,6 +5,8 @@ Commands:
   femreg mesh SCENE.toml -o FILE.msh  write the mesh of a builder scene to a .msh file
   femreg forward SCENE.toml -o DIR    forward solve (pressure or prescribed inward motion)
   femreg demo -o DIR                  two-sphere forward solves against the analytic solution
+  femreg estimate SCENE.toml -o DIR   estimate E and forces (targets from files or synthetic)
+  femreg table1 -o DIR                the paper's Table 1 (two spheres), ours beside theirs
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from femreg_fenicsx import compat  # noqa: I001  (first: PyPI wheel initialisation)
 from mpi4py import MPI
@@ -137,6 +140,103 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _options(args: argparse.Namespace) -> Any:
+    from femreg_fenicsx.optimizer import EstimateOptions  # noqa: PLC0415
+
+    return EstimateOptions(mode=args.mode, stopping=args.stopping,
+                           max_iterations=args.max_iterations, two_trial=args.two_trial,
+                           block_iterations=args.block_iterations)
+
+
+def _pairs(items: list[str], what: str) -> dict[str, str]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise FemregError(f"{what} {item!r}: expected NAME=VALUE")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def cmd_estimate(args: argparse.Namespace) -> int:
+    from femreg_fenicsx import mesh as meshmod  # noqa: PLC0415
+    from femreg_fenicsx.experiments import synthetic_targets  # noqa: PLC0415
+    from femreg_fenicsx.forward import ForwardProblem  # noqa: PLC0415
+    from femreg_fenicsx.misfit import TargetSurface  # noqa: PLC0415
+    from femreg_fenicsx.optimizer import estimate  # noqa: PLC0415
+    from femreg_fenicsx.reduced import ReducedFunctional  # noqa: PLC0415
+    from femreg_fenicsx.report import write_estimation  # noqa: PLC0415
+    from femreg_fenicsx.scene import Scene  # noqa: PLC0415
+
+    # validate everything before anything is written
+    scene = Scene.from_toml(args.scene)
+    opts = _options(args)
+    files = _pairs(args.target, "--target")
+    true_E = {k: float(v) for k, v in _pairs(args.true_E, "--true-E").items()}
+    if files and args.synthetic_inward is not None:
+        raise FemregError("give either --target files or --synthetic-inward, not both")
+    if not files and args.synthetic_inward is None:
+        raise FemregError("no targets: give --target NAME=FILE for each moving surface, or "
+                          "--synthetic-inward D (with --true-E NAME=VALUE)")
+    comm = MPI.COMM_WORLD
+    targets = {name: TargetSurface.from_file(path, name) for name, path in files.items()}
+    md = meshmod.for_scene(scene, comm)
+    if args.synthetic_inward is not None:
+        scene.with_E(true_E)  # validates the names
+        targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward)
+    fp = ForwardProblem(scene, md, reuse=args.reuse)
+    rf = ReducedFunctional(fp, targets)
+    out = _prepare_outdir(args.output)
+    _say(f"{scene.name}: {fp.dofs} dofs, {rf.n_E} moduli and {rf.n_F} force components to "
+         f"estimate on {comm.size} rank(s); {fp.treatment}")
+    res = estimate(rf, opts, outdir=out, resume=args.resume)
+    write_estimation(out, res, rf)
+    _say(f"{res.reason} after {res.iterations} iterations: Φ = {res.phi:.4e}, RMS surface "
+         f"distance {res.rms_error:.4e}")
+    for name, e in res.E.items():
+        _say(f"  E[{name}] = {e:.6g}  (E/E_ref = {res.E_ratio[name]:.6g})")
+    _say(f"wrote {out / 'result.json'}, displacement.xdmf, convergence.png, history.jsonl")
+    return 0
+
+
+def cmd_table1(args: argparse.Namespace) -> int:
+    from femreg_fenicsx.experiments import PAPER_TABLE1, table1  # noqa: PLC0415
+    from femreg_fenicsx.report import table1_markdown, table1_plot  # noqa: PLC0415
+
+    opts = _options(args)
+    if args.mesh_size <= 0:
+        raise FemregError(f"--mesh-size = {args.mesh_size}, expected > 0")
+    true_E = PAPER_TABLE1["true_E"] + ([1000] if args.with_1000 else [])
+    init_E = PAPER_TABLE1["initial_E"] + ([1500] if args.with_1000 else [])
+    out = _prepare_outdir(args.output)
+    comm = MPI.COMM_WORLD
+    _say(f"Table 1: two spheres, mesh size {args.mesh_size}, {comm.size} rank(s), "
+         f"mode {opts.mode}, stopping {opts.stopping}")
+    rows = table1(comm, mesh_size=args.mesh_size, true_E=true_E, initial_E=init_E,
+                  options=opts, target_mesh_size=args.target_mesh_size, noise=args.noise,
+                  reuse=args.reuse, outdir=out)
+    text = (f"# Table 1 (mesh size {args.mesh_size}, {rows[0]['dofs']} dofs"
+            + (f", targets from mesh size {args.target_mesh_size}" if args.target_mesh_size else "")
+            + (f", noise {args.noise}" if args.noise else "") + ")\n\n"
+            + table1_markdown(rows, PAPER_TABLE1))
+    if comm.rank == 0:
+        (out / "table1.md").write_text(text)
+    table1_plot(out / "table1.png", rows, PAPER_TABLE1, comm)
+    _say(text)
+    _say(f"wrote {out / 'table1.json'}, table1.md, table1.png")
+    return 0
+
+
+def _add_estimate_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mode", default="joint", choices=["joint", "alternating"])
+    p.add_argument("--stopping", default="scaled", choices=["scaled", "paper"])
+    p.add_argument("--max-iterations", type=int, default=300)
+    p.add_argument("--block-iterations", type=int, default=5)
+    p.add_argument("--two-trial", action="store_true", help="the paper's two-trial scheme")
+    p.add_argument("--reuse", default="refactor", choices=["refactor", "krylov"],
+                   help="after an E change: refactorize, or CG preconditioned by the kept factorization")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="femreg", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -164,6 +264,27 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-o", "--output", default="out/demo")
     d.add_argument("--mesh-size", type=float, default=0.4)
     d.set_defaults(func=cmd_demo)
+    e = sub.add_parser("estimate", help="estimate E and nodal forces of a scene")
+    e.add_argument("scene", help="scene TOML file")
+    e.add_argument("-o", "--output", required=True, help="output directory")
+    e.add_argument("--target", action="append", metavar="NAME=FILE",
+                   help="target surface file (STL/PLY/OBJ/VTK) of a moving surface")
+    e.add_argument("--synthetic-inward", type=float, metavar="D",
+                   help="make targets by an inward displacement D on the force boundaries")
+    e.add_argument("--true-E", action="append", metavar="NAME=VALUE",
+                   help="true E of a subdomain for synthetic targets")
+    e.add_argument("--resume", action="store_true", help="continue from DIR's checkpoint")
+    _add_estimate_options(e)
+    e.set_defaults(func=cmd_estimate)
+
+    t = sub.add_parser("table1", help="the paper's Table 1 on the two-sphere scene")
+    t.add_argument("-o", "--output", default="out/table1")
+    t.add_argument("--mesh-size", type=float, default=0.5)
+    t.add_argument("--target-mesh-size", type=float, help="targets from another (finer) mesh")
+    t.add_argument("--noise", type=float, default=0.0, help="Gaussian noise on target vertices")
+    t.add_argument("--with-1000", action="store_true", help="add the case true E = 1000")
+    _add_estimate_options(t)
+    t.set_defaults(func=cmd_table1)
     return p
 
 

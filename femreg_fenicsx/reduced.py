@@ -122,10 +122,11 @@ class ReducedFunctional:
     def F_slice(self) -> slice:
         return slice(self.n_E, self.n_E + self.n_F)
 
-    def layout(self) -> dict[str, object]:
-        """The control vector layout, explicitly."""
+    def layout(self, with_node_ids: bool = True) -> dict[str, object]:
+        """The control vector layout, explicitly (slices are [start, stop))."""
+        ids = self.force_node_ids.tolist() if with_node_ids else "see forces.node_ids"
         return {"E": {"slice": [0, self.n_E], "subdomains": self.E_names},
-                "F": {"slice": [self.n_E, self.size], "node_ids": self.force_node_ids.tolist(),
+                "F": {"slice": [self.n_E, self.n_E + self.n_F], "node_ids": ids,
                       "components": "xyz per node, nodes in node-id order"},
                 "c": {"slice": [self.n_E + self.n_F, self.size],
                       "modes": ["tx", "ty", "tz", "L*rx", "L*ry", "L*rz"][:self.n_c]}}

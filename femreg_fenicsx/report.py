@@ -127,3 +127,106 @@ def forward_demo(comm: MPI.Comm, *, mesh_size: float = 0.4, out: Path | None = N
         if comm.rank == 0:
             (Path(out) / "demo.md").write_text(text)
     return text
+
+
+# --- estimation results -----------------------------------------------------------------------
+
+def _pyplot():
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    return plt
+
+
+def convergence_plot(path: Path | str, history: list[dict[str, Any]],
+                     comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """Φ and |∇Φ| against iteration, and E against iteration (the paper's Fig. 6). Rank 0."""
+    if comm.rank != 0 or not history:
+        return
+    plt = _pyplot()
+    it = [r["iteration"] for r in history]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].semilogy(it, [max(r["phi"], 1e-300) for r in history], label="Φ")
+    ax[0].semilogy(it, [max(r["grad_F_norm"], 1e-300) for r in history], label="|∂Φ/∂F|")
+    ax[0].semilogy(it, [max(r["grad_E_norm"], 1e-300) for r in history], label="|∂Φ/∂E|")
+    ax[0].set_xlabel("iteration")
+    ax[0].legend()
+    ax[0].set_title("convergence")
+    names = list(history[0]["E"])
+    for name in names:
+        ax[1].plot(it, [r["E"][name] for r in history], label=name)
+    ax[1].set_xlabel("iteration")
+    ax[1].set_ylabel("E")
+    ax[1].legend()
+    ax[1].set_title("Young's moduli")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_estimation(outdir: Path | str, res: Any, rf: Any, *, extra: Mapping[str, Any] | None = None) -> None:
+    """result.json, displacement.xdmf and convergence.png of an estimation. Collective."""
+    from femreg_fenicsx import compat  # noqa: PLC0415
+
+    outdir = Path(outdir)
+    fp = rf.fp
+    data = {"scene": fp.scene.name, "E": res.E, "E_ratio": res.E_ratio,
+            "reference": fp.scene.reference.name, "iterations": res.iterations,
+            "reason": res.reason, "phi": res.phi, "rms_error": res.rms_error,
+            "history": res.history, "timings": res.timings, "trials": res.trials,
+            "dofs": fp.dofs, "ranks": fp.comm.size, "dolfinx_version": compat.DOLFINX_VERSION,
+            "treatment": fp.treatment, "control_layout": rf.layout(with_node_ids=False),
+            "forces": {"node_ids": rf.force_node_ids, "values": res.x[rf.F_slice].reshape(-1, 3)},
+            **(extra or {})}
+    write_json(outdir / "result.json", data, fp.comm)
+    u = rf.displacement(res.x)
+    write_displacement(outdir / "displacement.xdmf", fp.to_function(u))
+    u.destroy()
+    convergence_plot(outdir / "convergence.png", res.history, fp.comm)
+
+
+def table1_markdown(rows: list[dict[str, Any]], paper: Mapping[str, list[Any]] | None = None) -> str:
+    """Our Table 1 beside the paper's, as markdown."""
+    header = ["true E", "initial E", "recovered E", "error", "iterations", "seconds"]
+    body = [[f"{r['true_E']:g}", f"{r['initial_E']:g}", f"{r['recovered_E']:.3f}",
+             f"{100 * r['rel_error']:+.3f}%", r["iterations"], f"{r['seconds']:.1f}"] for r in rows]
+    text = "Ours:\n\n" + markdown_table(header, body)
+    total = sum(r["iterations"] for r in rows)
+    worst = max(abs(r["rel_error"]) for r in rows) if rows else float("nan")
+    text += f"\n\nTotal iterations {total}; largest |error| {100 * worst:.3f}%.\n"
+    if paper is not None:
+        pr = [[f"{t:g}", f"{i:g}", f"{e:.2f}", f"{p:+.1f}%", n, "-"] for t, i, e, p, n in zip(
+            paper["true_E"], paper["initial_E"], paper["recovered_E"], paper["rel_error_pct"],
+            paper["iterations"])]
+        text += "\nThe paper (Table 1):\n\n" + markdown_table(header, pr)
+        text += (f"\n\nTotal iterations {sum(paper['iterations'])}; largest |error| "
+                 f"{max(abs(p) for p in paper['rel_error_pct']):.1f}%.\n")
+    return text
+
+
+def table1_plot(path: Path | str, rows: list[dict[str, Any]], paper: Mapping[str, list[Any]],
+                comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """Relative error of recovered E against true E, ours and the paper's. Rank 0."""
+    if comm.rank != 0:
+        return
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].plot(paper["true_E"], paper["rel_error_pct"], "s--", label="paper")
+    ax[0].plot([r["true_E"] for r in rows], [100 * r["rel_error"] for r in rows], "o-",
+               label="femreg_fenicsx")
+    ax[0].axhline(0, color="k", lw=0.5)
+    ax[0].set_xlabel("true inner E (outer E = 10)")
+    ax[0].set_ylabel("relative error of recovered E [%]")
+    ax[0].legend()
+    ax[1].bar(np.arange(len(paper["true_E"])) - 0.2, paper["iterations"], 0.4, label="paper")
+    ax[1].bar(np.arange(len(rows)) + 0.2, [r["iterations"] for r in rows], 0.4,
+              label="femreg_fenicsx")
+    ax[1].set_xticks(np.arange(len(rows)), [f"{r['true_E']:g}" for r in rows])
+    ax[1].set_xlabel("true inner E")
+    ax[1].set_ylabel("L-BFGS-B iterations")
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

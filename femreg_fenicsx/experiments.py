@@ -1,0 +1,171 @@
+"""The paper's experiments on the two-sphere scene: synthetic targets, Table 1, sensitivity.
+
+All functions are collective on the communicator of the mesh they are given.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from mpi4py import MPI
+
+import numpy as np
+
+from femreg_fenicsx.exceptions import FemregError
+from femreg_fenicsx.forward import ForwardProblem
+from femreg_fenicsx.mesh import MeshData, two_spheres, two_spheres_scene
+from femreg_fenicsx.misfit import TargetSurface, target_from_displacement
+from femreg_fenicsx.optimizer import EstimateOptions, EstimationResult, estimate
+from femreg_fenicsx.reduced import ReducedFunctional
+from femreg_fenicsx.scene import Scene
+
+__all__ = ["PAPER_TABLE1", "inward_radial", "synthetic_targets", "table1", "table1_case",
+           "sensitivity_study"]
+
+log = logging.getLogger(__name__)
+
+#: The paper's Table 1: true E, initial guess, recovered E, relative error (%), iterations.
+PAPER_TABLE1 = {
+    "true_E": [50, 100, 150, 200, 250, 300, 350, 400, 450],
+    "initial_E": [100, 200, 200, 300, 300, 400, 400, 500, 500],
+    "recovered_E": [51.76, 98.89, 146.98, 202.14, 243.16, 292.07, 330.81, 373.47, 369.07],
+    "rel_error_pct": [3.5, -1.1, -2.0, 1.1, -2.7, -2.6, -5.5, -6.6, -18.0],
+    "iterations": [100, 33, 11, 8, 5, 6, 4, 5, 4],
+}
+
+
+def inward_radial(magnitude: float, center: Sequence[float] = (0.0, 0.0, 0.0)):
+    """Callable for a prescribed displacement of ``magnitude`` towards ``center``."""
+    c = np.asarray(center, dtype=float)
+
+    def fn(x: np.ndarray) -> np.ndarray:
+        d = x - c[:, None]
+        return -magnitude * d / np.linalg.norm(d, axis=0)
+
+    return fn
+
+
+def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, float],
+                      inward: float | None = 0.75, pressure: float | None = None,
+                      noise: float = 0.0, seed: int = 0) -> dict[str, TargetSurface]:
+    """Targets from a forward run with the true E: the deformed moving surfaces.
+
+    The load is an inward radial displacement of ``inward`` on the force boundaries (the
+    paper's 0.75), or a uniform ``pressure``. ``meshdata`` may be a finer mesh than the one
+    used for estimation (no inverse crime). ``noise``: standard deviation of Gaussian noise
+    added to every target vertex (same on all ranks: seeded).
+    """
+    fp = ForwardProblem(scene.with_E(dict(E_true)), meshdata,
+                        options_prefix="femreg_target_")
+    if (inward is None) == (pressure is None):
+        raise FemregError("synthetic_targets: give exactly one of inward and pressure")
+    if inward is not None:
+        u, _ = fp.solve_prescribed({b.name: inward_radial(inward)
+                                    for b in scene.boundaries_with("force")})
+    else:
+        u = fp.solve_forces(fp.pressure_forces(pressure))
+    rng = np.random.default_rng(seed)
+    targets = {}
+    for name, nodes in fp.surfaces.items():
+        disp = fp.surface_displacement(u, name)
+        if noise > 0:
+            disp = disp + rng.normal(scale=noise, size=disp.shape)
+        targets[name] = target_from_displacement(name, nodes.coords, fp.surface_triangles(name),
+                                                 disp)
+    u.destroy()
+    fp.destroy()
+    return targets
+
+
+def table1_case(meshdata: MeshData, *, true_E: float, initial_E: float, mesh_size: float,
+                options: EstimateOptions | None = None, target_meshdata: MeshData | None = None,
+                noise: float = 0.0, outdir: Path | None = None, reuse: str = "refactor",
+                E_outer: float = 10.0) -> tuple[dict[str, Any], EstimationResult, ReducedFunctional]:
+    """One column of Table 1: recover the inner E from targets made with ``true_E``."""
+    t0 = time.perf_counter()
+    scene = two_spheres_scene(E_inner=initial_E, E_outer=E_outer, mesh_size=mesh_size)
+    targets = synthetic_targets(scene, target_meshdata or meshdata,
+                                E_true={"inner": true_E}, inward=0.75, noise=noise)
+    fp = ForwardProblem(scene, meshdata, reuse=reuse)
+    rf = ReducedFunctional(fp, targets)
+    res = estimate(rf, options, outdir=outdir)
+    rec = {"true_E": true_E, "initial_E": initial_E, "recovered_E": res.E["inner"],
+           "rel_error": (res.E["inner"] - true_E) / true_E, "iterations": res.iterations,
+           "phi": res.phi, "rms_error": res.rms_error, "reason": res.reason,
+           "seconds": time.perf_counter() - t0, "factorizations": fp.stats.factorizations,
+           "factorize_s": fp.stats.factorize_s, "dofs": fp.dofs}
+    return rec, res, rf
+
+
+def table1(comm: MPI.Comm, *, mesh_size: float = 0.5,
+           true_E: Sequence[float] = PAPER_TABLE1["true_E"],
+           initial_E: Sequence[float] = PAPER_TABLE1["initial_E"],
+           options: EstimateOptions | None = None, target_mesh_size: float | None = None,
+           noise: float = 0.0, reuse: str = "refactor",
+           outdir: Path | None = None) -> list[dict[str, Any]]:
+    """The paper's Table 1 on our solver. Writes ``table1.json`` as each case finishes."""
+    from femreg_fenicsx.report import write_json  # noqa: PLC0415
+
+    if len(true_E) != len(initial_E):
+        raise FemregError("table1: true_E and initial_E must have the same length")
+    md = two_spheres(comm, mesh_size=mesh_size)
+    md_t = two_spheres(comm, mesh_size=target_mesh_size) if target_mesh_size else None
+    rows: list[dict[str, Any]] = []
+    for Et, E0 in zip(true_E, initial_E):
+        case_dir = None if outdir is None else Path(outdir) / f"case_E{Et:g}"
+        rec, res, rf = table1_case(md, true_E=float(Et), initial_E=float(E0),
+                                   mesh_size=mesh_size, options=options,
+                                   target_meshdata=md_t, noise=noise, outdir=case_dir,
+                                   reuse=reuse)
+        rows.append(rec)
+        log.info("true E %g: recovered %.4f (%+.3f %%) in %d iterations, %.1f s", Et,
+                 rec["recovered_E"], 100 * rec["rel_error"], rec["iterations"], rec["seconds"])
+        rf.fp.destroy()
+        if outdir is not None:
+            write_json(Path(outdir) / "table1.json",
+                       {"mesh_size": mesh_size, "target_mesh_size": target_mesh_size,
+                        "noise": noise, "ranks": comm.size,
+                        "options": dataclasses.asdict(options or EstimateOptions()),
+                        "cases": rows, "paper": PAPER_TABLE1}, comm)
+    return rows
+
+
+def sensitivity_study(comm: MPI.Comm, *, mesh_size: float = 0.5,
+                      E_inner: Sequence[float] = (20, 50, 100, 200, 400, 700, 1000),
+                      forces: Sequence[float] = (0.25, 0.5, 1.0, 1.5, 2.0),
+                      E_outer: float = 10.0, force_for_E: float = 1.0,
+                      E_for_force: Sequence[float] = (50.0, 100.0, 400.0)) -> dict[str, Any]:
+    """The paper's Figs. 3–4: deformed inner and outer radius against inner E (at a fixed
+    force) and against force magnitude (at fixed E). The force is a nodal force of the
+    given magnitude towards the centre on every outer-surface node; ν 0.40 inner, 0.35 outer.
+    """
+    md = two_spheres(comm, mesh_size=mesh_size)
+    scene = two_spheres_scene(E_inner=100.0, E_outer=E_outer, mesh_size=mesh_size)
+    fp = ForwardProblem(scene, md)
+    X = fp.forces.coords
+    direction = -(X / np.linalg.norm(X, axis=1)[:, None]).ravel()
+
+    def radii(E_in: float, magnitude: float) -> tuple[float, float]:
+        fp.set_E({"inner": E_in})
+        u = fp.solve_forces(magnitude * direction, project=True)
+        out = []
+        for name in ("inner_surface", "outer_surface"):
+            nodes = fp.surfaces[name]
+            p = nodes.coords + fp.surface_displacement(u, name)
+            out.append(float(np.linalg.norm(p, axis=1).mean()))
+        u.destroy()
+        return out[0], out[1]
+
+    vs_E = [radii(float(E), force_for_E) for E in E_inner]
+    vs_F = {float(E): [radii(float(E), float(m)) for m in forces] for E in E_for_force}
+    fp.destroy()
+    return {"E_inner": list(E_inner), "force_for_E": force_for_E,
+            "inner_radius_vs_E": [r[0] for r in vs_E], "outer_radius_vs_E": [r[1] for r in vs_E],
+            "forces": list(forces),
+            "inner_radius_vs_force": {k: [r[0] for r in v] for k, v in vs_F.items()},
+            "outer_radius_vs_force": {k: [r[1] for r in v] for k, v in vs_F.items()}}

@@ -11,6 +11,8 @@ Commands:
 
 from __future__ import annotations
 
+from mpi4py import MPI
+
 import argparse
 import logging
 import sys
@@ -18,12 +20,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from femreg_fenicsx import compat  # noqa: I001  (first: PyPI wheel initialisation)
-from mpi4py import MPI
-
 import numpy as np
 
-from femreg_fenicsx import __version__
+from femreg_fenicsx import __version__, compat
 from femreg_fenicsx.exceptions import FemregError
 
 log = logging.getLogger("femreg")

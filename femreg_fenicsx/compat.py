@@ -139,7 +139,11 @@ def adjacency_to_array(adj: typing.Any, width: int) -> np.ndarray:
 def geometry_dofmap(msh: dolfinx.mesh.Mesh) -> np.ndarray:
     """Cell → geometry node indices as an (ncells, nodes_per_cell) array."""
     geom = msh.geometry
-    dm = geom.dofmaps(0) if hasattr(geom, "dofmaps") else geom.dofmap
+    dms = getattr(geom, "dofmaps", None)  # 0.10+: a list (one per coordinate element)
+    if dms is None:
+        dm = geom.dofmap
+    else:
+        dm = dms(0) if callable(dms) else dms[0]
     if isinstance(dm, np.ndarray):
         return dm
     width = len(dm.links(0)) if dm.num_nodes > 0 else 0

@@ -5,14 +5,14 @@ All functions are collective on the communicator of the mesh they are given.
 
 from __future__ import annotations
 
+from mpi4py import MPI
+
 import dataclasses
 import logging
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
-
-from mpi4py import MPI
 
 import numpy as np
 

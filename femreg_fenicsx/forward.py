@@ -18,13 +18,13 @@ the Moore–Penrose pseudo-inverse, symmetric, so adjoint solves stay consistent
 
 from __future__ import annotations
 
+from mpi4py import MPI
+from petsc4py import PETSc
+
 import dataclasses
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
-
-from mpi4py import MPI
-from petsc4py import PETSc
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -32,11 +32,21 @@ import numpy as np
 
 from femreg_fenicsx import compat
 from femreg_fenicsx.exceptions import LoadError, SceneError, SolverError
-from femreg_fenicsx.forms import (ConstitutiveLaw, elasticity_forms, isotropic_stress,
-                                  pressure_form, set_piecewise)
+from femreg_fenicsx.forms import (
+    ConstitutiveLaw,
+    elasticity_forms,
+    isotropic_stress,
+    pressure_form,
+    set_piecewise,
+)
 from femreg_fenicsx.mesh import MeshData, check_tags
-from femreg_fenicsx.nodes import (NodeSet, block_node_ids, boundary_blocks, node_set,
-                                  surface_triangles)
+from femreg_fenicsx.nodes import (
+    NodeSet,
+    block_node_ids,
+    boundary_blocks,
+    node_set,
+    surface_triangles,
+)
 from femreg_fenicsx.scene import Scene
 
 __all__ = ["DirichletToNeumann", "ForwardProblem", "SOLVERS", "rigid_body_modes"]

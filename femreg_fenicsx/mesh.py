@@ -8,14 +8,14 @@ sits beside its geometry.
 
 from __future__ import annotations
 
+from mpi4py import MPI
+
 import dataclasses
 import logging
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-from mpi4py import MPI
 
 import dolfinx
 import gmsh

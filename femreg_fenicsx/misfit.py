@@ -204,35 +204,53 @@ def point_triangle_closest(P: np.ndarray, A: np.ndarray, B: np.ndarray,
 class _ScipyClosest:
     """Exact closest points: candidates from a KD-tree on triangle centroids.
 
-    The nearest target vertex at distance r bounds the distance; every triangle containing a
-    point within r of the query has its centroid within r + ρ (ρ the largest centroid–vertex
-    distance), so all such triangles are tested exactly.
+    For each point the k nearest centroids are tested exactly, giving a distance bound d.
+    Any triangle with a point within d has its centroid within d + ρ (ρ the largest
+    centroid–vertex distance), so when the k-th centroid lies beyond d + ρ the answer is
+    exact; the remaining points test every triangle in that ball.
     """
 
-    def __init__(self, V: np.ndarray, F: np.ndarray) -> None:
+    def __init__(self, V: np.ndarray, F: np.ndarray, k: int = 8) -> None:
         self.V, self.F = V, F
         self.A, self.B, self.C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
         cent = (self.A + self.B + self.C) / 3
         self.rho = float(np.max(np.linalg.norm(np.stack([self.A, self.B, self.C]) - cent, axis=2)))
-        self.vtree = cKDTree(V)
         self.ctree = cKDTree(cent)
+        self.k = min(k, len(F))
 
-    def __call__(self, P: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    def _best(self, Q: np.ndarray, owner: np.ndarray, tri: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        pts = point_triangle_closest(Q[owner], self.A[tri], self.B[tri], self.C[tri])
+        diff = pts - Q[owner]
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        order = np.lexsort((d2, owner))  # by owner, then distance
+        first = order[np.r_[0, np.flatnonzero(np.diff(owner[order])) + 1]]
+        return pts[first], tri[first], d2[first]
+
+    def __call__(self, P: np.ndarray, chunk: int = 8192) -> tuple[np.ndarray, np.ndarray]:
         C = np.empty_like(P)
         I = np.empty(len(P), dtype=np.int64)
         for s in range(0, len(P), chunk):
             Q = P[s:s + chunk]
-            r, _ = self.vtree.query(Q)
-            cands = self.ctree.query_ball_point(Q, r + self.rho + 1e-12)
-            counts = np.fromiter((len(c) for c in cands), dtype=np.int64, count=len(Q))
-            tri = np.fromiter((t for c in cands for t in c), dtype=np.int64, count=counts.sum())
-            owner = np.repeat(np.arange(len(Q)), counts)
-            pts = point_triangle_closest(Q[owner], self.A[tri], self.B[tri], self.C[tri])
-            d2 = np.einsum("ij,ij->i", pts - Q[owner], pts - Q[owner])
-            order = np.lexsort((d2, owner))  # by owner, then distance
-            first = order[np.r_[0, np.flatnonzero(np.diff(owner[order])) + 1]]
-            C[s:s + chunk] = pts[first]
-            I[s:s + chunk] = tri[first]
+            n = len(Q)
+            dk, tk = self.ctree.query(Q, k=self.k)
+            dk, tk = dk.reshape(n, -1), tk.reshape(n, -1)
+            tri = tk.ravel()
+            pts = point_triangle_closest(np.repeat(Q, self.k, axis=0), self.A[tri], self.B[tri],
+                                         self.C[tri]).reshape(n, self.k, 3)
+            d2all = np.einsum("ijk,ijk->ij", pts - Q[:, None, :], pts - Q[:, None, :])
+            j = np.argmin(d2all, axis=1)
+            rows = np.arange(n)
+            c, i, d2 = pts[rows, j], tk[rows, j], d2all[rows, j]
+            unsure = np.flatnonzero(dk[:, -1] <= np.sqrt(d2) + self.rho)
+            if len(unsure) and self.k < len(self.F):
+                cands = self.ctree.query_ball_point(Q[unsure], np.sqrt(d2[unsure]) + self.rho + 1e-12)
+                counts = np.fromiter((len(x) for x in cands), dtype=np.int64, count=len(unsure))
+                tri = np.fromiter((t for x in cands for t in x), dtype=np.int64, count=counts.sum())
+                own = np.repeat(np.arange(len(unsure)), counts)
+                cu, iu, _ = self._best(Q[unsure], own, tri)
+                c[unsure], i[unsure] = cu, iu
+            C[s:s + chunk], I[s:s + chunk] = c, i
         return C, I
 
 

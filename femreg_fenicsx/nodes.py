@@ -10,10 +10,10 @@ each vertex once because each vertex has exactly one owner.
 
 from __future__ import annotations
 
+from mpi4py import MPI
+
 import dataclasses
 from collections.abc import Sequence
-
-from mpi4py import MPI
 
 import dolfinx
 import numpy as np

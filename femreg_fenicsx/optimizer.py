@@ -29,6 +29,8 @@ Every accepted iterate is recorded and written as it goes (``history.jsonl`` and
 
 from __future__ import annotations
 
+from mpi4py import MPI
+
 import dataclasses
 import json
 import logging
@@ -38,8 +40,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-
-from mpi4py import MPI
 
 import numpy as np
 import scipy.optimize
@@ -368,7 +368,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         rf.fp.set_E(E_x)
         dtn = rf.fp.dirichlet_to_neumann()
         w = dtn.displacement_of(f)
-        s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_c
+        s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_len
     else:
         s_f = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
     # a translation moves all N surface vertices: scale it so its curvature (≈ N/3 per unit)

@@ -30,19 +30,24 @@ motion is not, floating scenes also get rigid-body coefficients c as controls
 
 from __future__ import annotations
 
+from mpi4py import MPI
+from petsc4py import PETSc
+
 import dataclasses
 import logging
 from collections.abc import Mapping
-
-from mpi4py import MPI
-from petsc4py import PETSc
 
 import numpy as np
 
 from femreg_fenicsx.exceptions import SceneError
 from femreg_fenicsx.forward import ForwardProblem
-from femreg_fenicsx.misfit import (DistanceMap, TargetSurface, check_targets, residual_jacobian,
-                                  residuals)
+from femreg_fenicsx.misfit import (
+    DistanceMap,
+    TargetSurface,
+    check_targets,
+    residual_jacobian,
+    residuals,
+)
 
 __all__ = ["Evaluation", "RIGID_CONTROLS", "ReducedFunctional"]
 

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
+from mpi4py import MPI
+
 import json
 import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
-
-from mpi4py import MPI
 
 import dolfinx
 import dolfinx.io

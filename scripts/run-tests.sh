@@ -1,0 +1,107 @@
+#!/usr/bin/env bash
+# Run the test suite in one environment (which must already be set up):
+#
+#   scripts/run-tests.sh ENV [STAGE...]
+#     ENV:   debian  Debian's DOLFINx in .venv (/usr/bin/python3 based), Debian's OpenMPI mpirun
+#            wheel   PyPI's dolfinx-solver-real in .venv-wheel, the venv's own MPICH mpiexec
+#            chroot  the other Debian release in /var/cache/femreg/chroot-SUITE, its own mpirun
+#     STAGE: serial  PY -m pytest tests -q
+#            mpi     MPIRUN -n 2 PY -m pytest tests -q -m "not serial" -p no:cacheprovider
+#            lint    ruff check femreg_fenicsx            (debian only)
+#            default: serial mpi (+ lint for debian)
+#
+# Environment knobs:
+#   FEMREG_SLOW=1             also run tests marked slow (the tests read it)
+#   FEMREG_NP=2               rank count of the mpi stage
+#   FEMREG_TEST_TIMEOUT=1200  seconds per pytest command before it is killed (a hung MPI run)
+#   FEMREG_ALLOW_NO_TESTS=1   accept pytest exit 5 ("no tests collected/selected"); by default
+#                             it is a failure, so that an empty or fully deselected suite is
+#                             never reported as green
+#   PYTEST_ADDOPTS            extra pytest options (e.g. "-x -k solver")
+# Exit status: 0 when every requested stage passed, else 1 (all stages run regardless).
+set -euo pipefail
+. "$(dirname "${BASH_SOURCE[0]}")/common.sh"
+cd "$FEMREG_ROOT"
+
+ENV_NAME="${1:-}"; shift || true
+NP="${FEMREG_NP:-2}"
+TIMEOUT="${FEMREG_TEST_TIMEOUT:-1200}"
+
+case "$ENV_NAME" in
+    debian)
+        PY=("$FEMREG_ROOT/.venv/bin/python")
+        [ -x "${PY[0]}" ] || die "no .venv: run scripts/setup-debian.sh (or make test) first"
+        launcher=/usr/bin/mpirun.openmpi; [ -x "$launcher" ] || launcher=/usr/bin/mpirun
+        MPIRUN=("$launcher")
+        # OpenMPI refuses root without these; --oversubscribe lets -n exceed the detected slots.
+        [ "$(id -u)" -ne 0 ] || MPIRUN+=(--allow-run-as-root)
+        MPIRUN+=(--oversubscribe)
+        WRAP=()
+        default_stages=(serial mpi lint) ;;
+    wheel)
+        PY=("$FEMREG_ROOT/.venv-wheel/bin/python")
+        [ -x "${PY[0]}" ] || die "no .venv-wheel: run scripts/setup-wheel.sh (or make test-wheel) first"
+        MPIRUN=("$FEMREG_ROOT/.venv-wheel/bin/mpiexec")   # MPICH (hydra): no root flags needed
+        WRAP=()
+        default_stages=(serial mpi) ;;
+    chroot)
+        # Inside the chroot: its own /usr/bin/python3 and OpenMPI mpirun; the repo is /femreg
+        # (cwd) on PYTHONPATH, OMPI_ALLOW_RUN_AS_ROOT* set by chroot.sh.
+        PY=(/usr/bin/python3)
+        MPIRUN=(mpirun --oversubscribe)
+        WRAP=("$FEMREG_ROOT/scripts/chroot.sh" run)
+        default_stages=(serial mpi) ;;
+    *) die "usage: $0 debian|wheel|chroot [serial|mpi|lint ...]" ;;
+esac
+[ "$#" -gt 0 ] || set -- "${default_stages[@]}"
+
+# Run one command; map pytest's exit 5 (nothing collected/selected) to failure unless allowed.
+run_stage() {  # run_stage NAME CMD...
+    local name="$1" rc=0 t0=$SECONDS; shift
+    log "[$ENV_NAME/$name] $*"
+    "$@" || rc=$?
+    if [ "$rc" -eq 5 ] && [ "$name" != lint ]; then
+        if [ -n "${FEMREG_ALLOW_NO_TESTS:-}" ]; then
+            log "[$ENV_NAME/$name] pytest collected/selected no tests (exit 5): accepted (FEMREG_ALLOW_NO_TESTS)"
+            rc=0
+        else
+            log "[$ENV_NAME/$name] pytest collected/selected no tests (exit 5): FAILED"
+        fi
+    elif [ "$rc" -eq 124 ] || [ "$rc" -eq 137 ]; then
+        log "[$ENV_NAME/$name] killed after ${TIMEOUT}s (FEMREG_TEST_TIMEOUT): hung?"
+    fi
+    if [ "$rc" -eq 0 ]; then
+        log "[$ENV_NAME/$name] OK ($((SECONDS - t0)) s)"
+    else
+        log "[$ENV_NAME/$name] FAILED, exit $rc ($((SECONDS - t0)) s)"
+    fi
+    return "$rc"
+}
+
+# Ctrl-C / TERM: stop after the current command instead of going on to the next stage.
+trap 'log "[$ENV_NAME] interrupted"; exit 130' INT
+trap 'log "[$ENV_NAME] terminated"; exit 143' TERM
+
+failed=()
+for stage in "$@"; do
+    case "$stage" in
+        serial)
+            run_stage serial "${WRAP[@]}" timeout --foreground -k 30 "$TIMEOUT" \
+                "${PY[@]}" -m pytest tests -q || failed+=(serial) ;;
+        mpi)
+            # mpirun/mpiexec exit non-zero when any rank does, so a failure on rank 1 alone fails too.
+            run_stage mpi "${WRAP[@]}" timeout --foreground -k 30 "$TIMEOUT" \
+                "${MPIRUN[@]}" -n "$NP" "${PY[@]}" -m pytest tests -q -m "not serial" -p no:cacheprovider --color=no \
+                || failed+=(mpi) ;;
+        lint)
+            [ "$ENV_NAME" = debian ] || die "lint runs in the debian env only"
+            run_stage lint "$FEMREG_ROOT/.venv/bin/ruff" check femreg_fenicsx || failed+=(lint) ;;
+        *) die "unknown stage '$stage' (serial, mpi, lint)" ;;
+    esac
+done
+
+if [ "${#failed[@]}" -gt 0 ]; then
+    log "[$ENV_NAME] FAILED stages: ${failed[*]}"
+    exit 1
+fi
+log "[$ENV_NAME] all stages OK: $*"

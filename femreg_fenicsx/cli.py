@@ -207,6 +207,17 @@ def cmd_table1(args: argparse.Namespace) -> int:
         raise FemregError(f"--mesh-size = {args.mesh_size}, expected > 0")
     true_E = PAPER_TABLE1["true_E"] + ([1000] if args.with_1000 else [])
     init_E = PAPER_TABLE1["initial_E"] + ([1500] if args.with_1000 else [])
+    if args.cases:
+        try:
+            wanted = [float(v) for v in args.cases.split(",")]
+        except ValueError:
+            raise FemregError(f"--cases {args.cases!r}: expected comma-separated true E values "
+                              f"from {true_E}") from None
+        unknown = [w for w in wanted if w not in true_E]
+        if unknown:
+            raise FemregError(f"--cases: {unknown} are not Table 1 cases {true_E}")
+        pairs = [(t, i) for t, i in zip(true_E, init_E) if t in wanted]
+        true_E, init_E = [p[0] for p in pairs], [p[1] for p in pairs]
     out = _prepare_outdir(args.output)
     comm = MPI.COMM_WORLD
     _say(f"Table 1: two spheres, mesh size {args.mesh_size}, {comm.size} rank(s), "
@@ -282,6 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--target-mesh-size", type=float, help="targets from another (finer) mesh")
     t.add_argument("--noise", type=float, default=0.0, help="Gaussian noise on target vertices")
     t.add_argument("--with-1000", action="store_true", help="add the case true E = 1000")
+    t.add_argument("--cases", help="only these true E values, comma separated (e.g. 50,450)")
     _add_estimate_options(t)
     t.set_defaults(func=cmd_table1)
     return p

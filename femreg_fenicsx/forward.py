@@ -498,9 +498,12 @@ class ForwardProblem:
             bcs.append(dolfinx.fem.dirichletbc(g, dofs))
         A = dolfinx.fem.petsc.create_matrix(self._a)
         compat.assemble_matrix_into(A, self._a, bcs, 1.0)
-        b = self.force_vector(f) if f is not None else A.createVecRight()
-        if f is None:
-            b.set(0.0)
+        rhs = dolfinx.fem.Function(self.V)  # lifting needs a ghosted vector
+        if f is not None:
+            fv = self.force_vector(f)
+            rhs.x.array[:fv.getLocalSize()] = fv.getArray(readonly=True)
+            fv.destroy()
+        b = compat.function_vector(rhs)
         compat.apply_lifting(b, [self._a], [bcs])
         b.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         dolfinx.fem.petsc.set_bc(b, bcs)
@@ -515,7 +518,7 @@ class ForwardProblem:
         r = self.K.createVecLeft()
         self.K.mult(x, r)
         reactions = self.restrict_to_forces(r)
-        for obj in (ksp, A, b, r):
+        for obj in (ksp, A, r):
             obj.destroy()
         return x, reactions
 

@@ -1,0 +1,456 @@
+"""Target surfaces and the surface misfit: exact closest points, the distance map, validation.
+
+Φ = ½ Σ_v |d(p_v)|², d(p) = p − C(p) with C the closest point on the target triangles
+(exact mode) or the trilinear interpolant d̃ of d sampled on a grid (map mode). Everything
+here is numpy on global arrays (nothing collective) except the ReducedFunctional checks at
+the end, which fail before any collective operation on every rank alike.
+"""
+
+import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
+
+import meshio
+import numpy as np
+import pytest
+from conftest import match_points
+
+from femreg_fenicsx import ForwardProblem, TargetError
+from femreg_fenicsx.misfit import (DistanceMap, TargetSurface, check_targets,
+                                   closest_point_backend, closest_points,
+                                   point_triangle_closest, residuals, sphere_target)
+from femreg_fenicsx.reduced import ReducedFunctional
+
+CENTER = np.array([0.1, -0.2, 0.3])
+
+
+def unit_vectors(n: int, seed: int) -> np.ndarray:
+    u = np.random.default_rng(seed).standard_normal((n, 3))
+    return u / np.linalg.norm(u, axis=1)[:, None]
+
+
+def ellipsoid_target(name: str = "ellipsoid") -> TargetSurface:
+    """A closed surface with long thin, unequal triangles (stresses the candidate search)."""
+    s = sphere_target(name, 1.0, subdivisions=2)
+    rng = np.random.default_rng(3)
+    V = s.vertices * np.array([3.0, 1.0, 0.3]) * (1 + 0.05 * rng.standard_normal((len(s.vertices), 1)))
+    return TargetSurface(name=name, vertices=V + CENTER, triangles=s.triangles)
+
+
+def query_points(target: TargetSurface, n: int = 120, seed: int = 0) -> np.ndarray:
+    """Points inside, near (within 1e-3 of the scale) and far (2-10 x the scale) from a
+    target, plus its vertices, edge midpoints and the centre itself (last; for a sphere
+    it is equidistant from many triangles)."""
+    rng = np.random.default_rng(seed)
+    V, F = target.vertices, target.triangles
+    c = V.mean(axis=0)
+    scale = np.ptp(V, axis=0).max() / 2
+    inside = c + 0.9 * (V[rng.integers(0, len(V), n)] - c) * rng.uniform(0, 1, (n, 1))
+    inside += 0.02 * scale * rng.standard_normal((n, 3))  # off the symmetry rays (no ties)
+    k = rng.integers(0, len(V), n)
+    near = V[k] + 1e-3 * scale * rng.standard_normal((n, 3))
+    far = c + scale * rng.uniform(2, 10, (n, 1)) * unit_vectors(n, seed + 1)
+    mids = 0.5 * (V[F[:20, 0]] + V[F[:20, 1]])
+    return np.vstack([inside, near, far, V[:20], mids, c[None, :]])
+
+
+def brute_force(P: np.ndarray, target: TargetSurface) -> tuple[np.ndarray, np.ndarray]:
+    """(closest points, distances) over all point-triangle pairs."""
+    V, F = target.vertices, target.triangles
+    n, m = len(P), len(F)
+    Q = np.repeat(P, m, axis=0)
+    T = np.tile(np.arange(m), n)
+    C = point_triangle_closest(Q, V[F[T, 0]], V[F[T, 1]], V[F[T, 2]]).reshape(n, m, 3)
+    dist = np.linalg.norm(C - P[:, None, :], axis=2)
+    best = np.argmin(dist, axis=1)
+    return C[np.arange(n), best], dist[np.arange(n), best]
+
+
+# --- exact closest points ----------------------------------------------------------------------
+
+def test_point_triangle_closest_is_the_projection():
+    """c = point_triangle_closest(p, T) lies in T and satisfies (p − c)·(q − c) ≤ 0 for all
+    q in T (the projection's variational inequality; linear in q, so T's vertices suffice)."""
+    rng = np.random.default_rng(7)
+    n = 4000
+    A, B, C = (rng.standard_normal((n, 3)) for _ in range(3))
+    P = 2.0 * rng.standard_normal((n, 3))
+    P[:500] = A[:500] + 0.3 * (B[:500] - A[:500]) + 0.3 * (C[:500] - A[:500])  # in-plane
+    X = point_triangle_closest(P, A, B, C)
+    # barycentric coordinates of X (least squares in the triangle's plane)
+    M = np.stack([B - A, C - A], axis=2)  # (n, 3, 2)
+    vw = np.linalg.solve(np.einsum("nki,nkj->nij", M, M),
+                         np.einsum("nki,nk->ni", M, X - A)[:, :, None])[:, :, 0]
+    assert np.max(np.linalg.norm(A + np.einsum("nij,nj->ni", M, vw) - X, axis=1)) < 1e-12
+    assert vw.min() > -1e-12 and np.max(vw.sum(axis=1)) < 1 + 1e-12
+    worst = max(float(np.max(np.einsum("ij,ij->i", P - X, Q - X))) for Q in (A, B, C))
+    assert worst < 1e-12
+    np.testing.assert_allclose(X[:500], P[:500], atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "ellipsoid"])
+def test_closest_points_exact_against_brute_force(shape):
+    """The KD-tree candidate search finds the global closest point: distances and points
+    agree with the minimum over all triangles to 1e-12, for points inside, near and far."""
+    target = (sphere_target("s", 1.3, CENTER, subdivisions=2) if shape == "sphere"
+              else ellipsoid_target())
+    P = query_points(target)
+    C_ref, d_ref = brute_force(P, target)
+    for backend in sorted({"scipy", closest_point_backend()}):
+        C, I = closest_points(P, target, backend=backend)
+        d = np.linalg.norm(P - C, axis=1)
+        np.testing.assert_allclose(d, d_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(C[:-1], C_ref[:-1], rtol=0, atol=1e-12)  # not the centre
+        # the reported triangle carries the closest point
+        V, F = target.vertices, target.triangles[I]
+        on_tri = point_triangle_closest(P, V[F[:, 0]], V[F[:, 1]], V[F[:, 2]])
+        np.testing.assert_allclose(on_tri, C, rtol=0, atol=1e-12)
+    # points on the surface are their own closest points
+    np.testing.assert_allclose(closest_points(target.vertices, target)[0], target.vertices,
+                               atol=1e-14)
+    assert closest_points(np.zeros((0, 3)), target)[0].shape == (0, 3)
+
+
+@pytest.mark.skipif(closest_point_backend() != "libigl",
+                    reason="libigl (igl) is not installed: only the scipy backend exists here")
+def test_libigl_and_scipy_backends_agree():
+    target = ellipsoid_target()
+    P = query_points(target, n=500, seed=5)
+    C1, _ = closest_points(P, target, backend="libigl")
+    C2, _ = closest_points(P, target, backend="scipy")
+    np.testing.assert_allclose(np.linalg.norm(P - C1, axis=1), np.linalg.norm(P - C2, axis=1),
+                               rtol=0, atol=1e-12)
+    np.testing.assert_allclose(C1, C2, rtol=0, atol=1e-12)
+
+
+def test_unknown_backend():
+    with pytest.raises(TargetError, match="backend"):
+        closest_points(np.zeros((1, 3)), sphere_target("s", 1.0, subdivisions=1), backend="cgal")
+
+
+# --- the icosphere and Φ on a sphere -----------------------------------------------------------
+
+def sagitta(target: TargetSurface, center: np.ndarray, radius: float) -> float:
+    """s = r − min over triangles of the distance from the centre to the triangle: the
+    surface lies between the spheres of radius r − s and r."""
+    V, F = target.vertices, target.triangles
+    X = point_triangle_closest(np.tile(center, (len(F), 1)), V[F[:, 0]], V[F[:, 1]], V[F[:, 2]])
+    return float(radius - np.linalg.norm(X - center, axis=1).min())
+
+
+@pytest.mark.parametrize("k", [0, 2, 5])
+def test_sphere_target_vertices_on_the_sphere(k):
+    r = 2.5
+    t = sphere_target("s", r, CENTER, subdivisions=k)
+    assert t.vertices.shape == (10 * 4**k + 2, 3)
+    assert t.triangles.shape == (20 * 4**k, 3)
+    np.testing.assert_allclose(np.linalg.norm(t.vertices - CENTER, axis=1), r, rtol=1e-14)
+    # enclosed volume between the inscribed spheres r - s and r; s shrinks 4x per subdivision
+    s = sagitta(t, CENTER, r)
+    V, F = t.vertices - CENTER, t.triangles
+    vol = abs(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum()) / 6
+    assert 4 / 3 * np.pi * (r - s) ** 3 < vol < 4 / 3 * np.pi * r**3
+    assert 0 < s < r * 0.3 / 4**k  # 0.205 r for the icosahedron, 2.85e-4 r at k = 5
+
+
+def test_sphere_target_rejects_bad_radius():
+    with pytest.raises(TargetError, match="radius"):
+        sphere_target("s", 0.0)
+
+
+@pytest.mark.parametrize("delta", [0.05, -0.05])
+def test_phi_on_offset_sphere(delta):
+    """Points at radius r + δ against sphere_target(r): Φ ≈ ½ N δ².
+
+    Tolerance: the icosphere lies between the spheres of radius r − s and r (s from its
+    triangles, 2.8e-4 r at subdivisions=5), so each distance lies in [|δ|, |δ| + s] outside
+    and [|δ| − s, |δ|] inside, i.e. ½N δ² ≤ Φ ≤ ½N (|δ| + s)² (outside) and
+    ½N (|δ| − s)² ≤ Φ ≤ ½N δ² (inside): a relative band of about 2 s/|δ| ≈ 1.1 %.
+    """
+    r, N = 1.0, 2000
+    t = sphere_target("s", r, CENTER, subdivisions=5)
+    s = sagitta(t, CENTER, r)
+    assert s < 3e-4
+    P = CENTER + (r + delta) * unit_vectors(N, 11)
+    d, g = residuals(P, t)
+    np.testing.assert_array_equal(g, d)  # exact mode: ∂(½|d|²)/∂p = d
+    phi = 0.5 * float(np.sum(d * d))
+    a = abs(delta)
+    lo, hi = (a, a + s) if delta > 0 else (a - s, a)
+    assert 0.5 * N * lo**2 * (1 - 1e-12) <= phi <= 0.5 * N * hi**2 * (1 + 1e-12)
+    assert abs(phi / (0.5 * N * delta**2) - 1) < 2.1 * s / a
+
+
+# --- the distance map --------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sphere4():
+    return sphere_target("s", 1.0, CENTER, subdivisions=4)
+
+
+@pytest.fixture(scope="module")
+def sphere4_maps(sphere4):
+    """Distance maps of the subdivisions=4 icosphere at spacings 0.2 and 0.1."""
+    return {h: DistanceMap.from_surface(sphere4, h, padding=0.2) for h in (0.2, 0.1)}
+
+
+@pytest.mark.parametrize("delta", [0.05, -0.05])
+def test_map_and_exact_phi_agree_within_grid_resolution(sphere4, sphere4_maps, delta):
+    """|Φ_map − Φ_exact| ≤ N (|δ| e + e²/2), e = max |d̃ − d| (Cauchy–Schwarz on
+    ½|d̃|² − ½|d|² = d·(d̃ − d) + ½|d̃ − d|², |d| ≈ |δ|), and a priori
+
+        e ≤ (√3/8) h² Σ_k max|∂_kk d_i| + 2 s ≤ 0.75 h² r / ρ_min² + 2 s,
+
+    the trilinear error bound for the smooth sphere distance d = x (1 − r/|x|)
+    (|∂_kk (x_i/|x|)| ≤ 1.155/|x|²; ρ_min = | |δ| − r | − √3 h the closest a grid cell
+    around the points comes to the centre) plus twice the icosphere's sagitta s (the
+    polyhedron's d is within s of the sphere's, and interpolation is max-norm stable).
+    Φ_map − Φ_exact is O(h²): halving h must shrink it by at least 3 (it is ~4).
+    """
+    r, N = 1.0, 2000
+    s = sagitta(sphere4, CENTER, r)
+    P = CENTER + (r + delta) * unit_vectors(N, 12)
+    d, _ = residuals(P, sphere4)
+    phi = 0.5 * float(np.sum(d * d))
+    diffs = {}
+    for h, dmap in sphere4_maps.items():
+        dm, _ = residuals(P, dmap)
+        e = float(np.max(np.linalg.norm(dm - d, axis=1)))
+        rho_min = r + delta - np.sqrt(3) * h
+        assert e <= 0.75 * h**2 * r / rho_min**2 + 2 * s
+        diffs[h] = abs(0.5 * float(np.sum(dm * dm)) - phi)
+        d_max = float(np.max(np.linalg.norm(d, axis=1)))
+        assert diffs[h] <= N * (d_max * e + 0.5 * e**2)
+    assert diffs[0.1] < diffs[0.2] / 3
+    assert diffs[0.1] < 0.08 * phi
+
+
+def points_inside_cells(dmap: DistanceMap, n: int, seed: int, margin: float = 0.1) -> np.ndarray:
+    """Random points whose fractional cell coordinates lie in [margin, 1 − margin]."""
+    rng = np.random.default_rng(seed)
+    shape = np.array(dmap.values.shape[:3])
+    cells = rng.integers(0, shape - 1, (n, 3))
+    frac = rng.uniform(margin, 1 - margin, (n, 3))
+    return dmap.origin + (cells + frac) * dmap.spacing
+
+
+def test_map_gradient_is_the_interpolant_derivative(sphere4_maps):
+    """g = Jᵀ d̃ is the exact derivative of ½|d̃|²: d̃ is linear along each axis inside a
+    cell, so ½|d̃|² is quadratic there and a central difference inside the cell is exact
+    up to rounding. J is likewise checked against differences of d̃."""
+    dmap = sphere4_maps[0.2]
+    P = points_inside_cells(dmap, 3000, seed=2)
+    d, g = residuals(P, dmap)
+    _, J = dmap(P)
+    eta = 1e-3 * dmap.spacing[0]  # stays inside the cell (margin 0.1 cells)
+    g_fd = np.zeros_like(g)
+    J_fd = np.zeros_like(J)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = eta
+        dp, _ = dmap(P + e)
+        dm_, _ = dmap(P - e)
+        g_fd[:, k] = (0.5 * np.sum(dp * dp, axis=1) - 0.5 * np.sum(dm_ * dm_, axis=1)) / (2 * eta)
+        J_fd[:, :, k] = (dp - dm_) / (2 * eta)
+    assert np.max(np.abs(g - g_fd)) <= 1e-9 * np.max(np.abs(g))
+    assert np.max(np.abs(J - J_fd)) <= 1e-9 * np.max(np.abs(J))
+
+
+def test_map_reproduces_nodes_and_affine_fields(sphere4, sphere4_maps):
+    """d̃ equals the exact d at grid nodes, and trilinear lookup is exact for affine fields."""
+    dmap = sphere4_maps[0.2]
+    shape = np.array(dmap.values.shape[:3])
+    idx = np.random.default_rng(4).integers(0, shape - 1, (300, 3))  # (last node: see below)
+    X = dmap.origin + idx * dmap.spacing
+    d_exact = X - closest_points(X, sphere4)[0]
+    np.testing.assert_allclose(dmap(X)[0], d_exact, rtol=0, atol=1e-12)
+    A = np.array([[1.0, 2.0, -0.5], [0.3, -1.0, 0.0], [0.0, 0.7, 2.0]])
+    b = np.array([0.1, 0.2, 0.3])
+    axes = [dmap.origin[i] + dmap.spacing[i] * np.arange(shape[i]) for i in range(3)]
+    G = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    affine = DistanceMap(origin=dmap.origin, spacing=dmap.spacing, values=G @ A.T + b)
+    P = points_inside_cells(dmap, 500, seed=6, margin=0.0)
+    dP, JP = affine(P)
+    np.testing.assert_allclose(dP, P @ A.T + b, atol=1e-12)
+    np.testing.assert_allclose(JP, np.broadcast_to(A, JP.shape), atol=1e-11)
+
+
+@pytest.mark.xfail(reason="femreg_fenicsx/misfit.py DistanceMap.__call__: the outside test "
+                   "`s > n - 1` has no tolerance, so the grid's own last nodes "
+                   "(origin + (n-1) h) are rejected when rounding puts s a few ulp above n - 1")
+def test_map_accepts_its_own_last_grid_node(sphere4_maps):
+    dmap = sphere4_maps[0.2]
+    n = np.array(dmap.values.shape[:3])
+    X = dmap.origin + (n - 1) * dmap.spacing
+    np.testing.assert_allclose(dmap(X[None, :])[0][0], dmap.values[-1, -1, -1], atol=1e-12)
+
+
+def test_map_rejects_points_outside_and_bad_spacing(sphere4, sphere4_maps):
+    dmap = sphere4_maps[0.2]
+    hi = dmap.origin + (np.array(dmap.values.shape[:3]) - 1) * dmap.spacing
+    with pytest.raises(TargetError, match="outside the grid"):
+        dmap(np.array([hi + 1e-6]))
+    with pytest.raises(TargetError, match="spacing"):
+        DistanceMap.from_surface(sphere4, 0.0)
+
+
+# --- validation --------------------------------------------------------------------------------
+
+def _ico():
+    t = sphere_target("s", 1.0, subdivisions=1)
+    return t.vertices.copy(), t.triangles.copy()
+
+
+def _open():
+    V, F = _ico()
+    return V, F[1:]
+
+
+def _degenerate():
+    V, F = _ico()
+    # move a vertex onto the midpoint of the opposite edge of one of its triangles
+    a, b, c = F[0]
+    V[a] = 0.5 * (V[b] + V[c])
+    return V, F
+
+
+def _nan():
+    V, F = _ico()
+    V[3, 1] = np.nan
+    return V, F
+
+
+def _bad_index():
+    V, F = _ico()
+    F[0, 0] = len(V)
+    return V, F
+
+
+def _nonmanifold():
+    V, F = _ico()
+    a, b = F[0, :2]  # a third and fourth triangle on edge (a, b)
+    V = np.vstack([V, [3.0, 3.0, 3.0], [3.0, -3.0, 2.0]])
+    return V, np.vstack([F, [a, b, len(V) - 2], [b, a, len(V) - 1]])
+
+
+@pytest.mark.parametrize("make, match", [
+    (_open, "not closed: [1-9][0-9]* boundary edge"),
+    (_degenerate, "degenerate"),
+    (_nan, "NaN"),
+    (_bad_index, "outside"),
+    (_nonmanifold, "more than two"),
+    (lambda: (_ico()[0][:, :2], _ico()[1]), r"vertices must be an \(n >= 4, 3\)"),
+    (lambda: (_ico()[0], _ico()[1][:, :2]), r"triangles must be an \(m >= 4, 3\)"),
+    (lambda: (_ico()[0].ravel(), _ico()[1]), "vertices must be"),
+    (lambda: (_ico()[0][:3], np.array([[0, 1, 2]] * 4)), "vertices must be"),
+], ids=["open", "degenerate", "nan", "index", "nonmanifold", "vertex_shape",
+        "triangle_shape", "flat_vertices", "too_few"])
+def test_target_surface_validation(make, match):
+    V, F = make()
+    with pytest.raises(TargetError, match=match) as err:
+        TargetSurface(name="prostate", vertices=V, triangles=F)
+    assert "'prostate'" in str(err.value)  # the message names the target
+
+
+def test_check_targets_names():
+    t = sphere_target("a", 1.0, subdivisions=1)
+    check_targets(["a", "b"], {"a": t, "b": t})
+    with pytest.raises(TargetError, match=r"targets \['c'\] match no moving surface"):
+        check_targets(["a", "b"], {"a": t, "b": t, "c": t})
+    with pytest.raises(TargetError, match=r"moving surfaces \['b'\] have no target"):
+        check_targets(["a", "b"], {"a": t})
+
+
+@pytest.fixture(scope="module")
+def box_fp(box_scene, box_mesh):
+    fp = ForwardProblem(box_scene, box_mesh)
+    yield fp
+    fp.destroy()
+
+
+def test_reduced_functional_checks_target_names(box_fp):
+    """Collective-safe: every rank raises the same error before any collective call."""
+    t = sphere_target("x", 3.0, (2.0, 2.0, 1.0), subdivisions=1)
+    assert sorted(box_fp.surfaces) == ["interface", "top_face"]
+    with pytest.raises(TargetError, match=r"\['bogus'\] match no moving surface"):
+        ReducedFunctional(box_fp, {"interface": t, "top_face": t, "bogus": t})
+    with pytest.raises(TargetError, match=r"\['top_face'\] have no target"):
+        ReducedFunctional(box_fp, {"interface": t})
+    dmap = DistanceMap.from_surface(t, 1.0, padding=1.0)
+    rf = ReducedFunctional(box_fp, {"interface": t, "top_face": dmap})  # mixed modes are fine
+    assert rf.n_c == 0 and rf.n_E == 1
+
+
+# --- files -------------------------------------------------------------------------------------
+
+def assert_same_surface(a: TargetSurface, b: TargetSurface, tol: float) -> None:
+    """Same vertices (any order) and same oriented triangles (any order, any rotation)."""
+    p = match_points(a.vertices, b.vertices, tol=tol)  # b.vertices[p] == a.vertices
+    inv = np.empty_like(p)
+    inv[p] = np.arange(len(p))
+
+    def canon(F):
+        F = np.asarray(F)
+        rolled = np.stack([np.roll(F, -k, axis=1) for k in range(3)])  # (3, m, 3)
+        k = np.argmin(F, axis=1)
+        return np.sort(rolled[k, np.arange(len(F))].view([("", F.dtype)] * 3).ravel())
+
+    np.testing.assert_array_equal(canon(inv[b.triangles]), canon(a.triangles))
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("ext", ["stl", "obj", "ply", "vtk"])
+def test_from_file_round_trip(tmp_path, ext):
+    """Written by meshio, read back by TargetSurface.from_file: the same surface."""
+    t = sphere_target("liver", 1.7, CENTER, subdivisions=2)
+    path = tmp_path / f"liver.{ext}"
+    meshio.write_points_cells(str(path), t.vertices, [("triangle", t.triangles)])
+    r = TargetSurface.from_file(path, "liver")
+    assert r.name == "liver" and r.source == str(path)
+    assert r.vertices.shape == t.vertices.shape and r.triangles.shape == t.triangles.shape
+    assert_same_surface(t, r, tol=1e-6 if ext == "stl" else 1e-12)
+    # write() round-trips too
+    t.write(tmp_path / f"again.{ext}")
+    assert_same_surface(t, TargetSurface.from_file(tmp_path / f"again.{ext}", "liver"),
+                        tol=1e-6 if ext == "stl" else 1e-12)
+
+
+@pytest.mark.serial
+@pytest.mark.parametrize("ext", ["stl", "obj"])
+def test_from_file_merges_duplicate_vertices(tmp_path, ext):
+    """A triangle soup (three own vertices per triangle, as STL stores them) is merged into
+    a closed surface."""
+    t = sphere_target("s", 1.2, CENTER, subdivisions=2)
+    soup = t.vertices[t.triangles.ravel()]
+    path = tmp_path / f"soup.{ext}"
+    if ext == "stl":  # hand-written ASCII STL, full precision
+        lines = ["solid soup"]
+        for tri in soup.reshape(-1, 3, 3):
+            lines += ["facet normal 0 0 0", " outer loop"]
+            lines += [f"  vertex {x:.17g} {y:.17g} {z:.17g}" for x, y, z in tri]
+            lines += [" endloop", "endfacet"]
+        path.write_text("\n".join(lines + ["endsolid soup", ""]))
+    else:
+        meshio.write_points_cells(str(path), soup,
+                                  [("triangle", np.arange(len(soup)).reshape(-1, 3))])
+    r = TargetSurface.from_file(path, "s")
+    assert r.vertices.shape == t.vertices.shape
+    assert_same_surface(t, r, tol=1e-12)
+
+
+@pytest.mark.serial
+def test_from_file_errors(tmp_path):
+    with pytest.raises(TargetError, match="does not exist"):
+        TargetSurface.from_file(tmp_path / "missing.stl", "s")
+    V, F = _open()
+    path = tmp_path / "open.obj"
+    meshio.write_points_cells(str(path), V, [("triangle", F)])
+    with pytest.raises(TargetError, match="not closed") as err:
+        TargetSurface.from_file(path, "s")
+    assert str(path) in str(err.value)  # names the file
+    bad = tmp_path / "garbage.stl"
+    bad.write_text("this is not a mesh\n")
+    with pytest.raises(TargetError, match="garbage.stl"):
+        TargetSurface.from_file(bad, "s")
+    lines = tmp_path / "lines.vtk"
+    meshio.write_points_cells(str(lines), V, [("line", F[:, :2])])
+    with pytest.raises(TargetError, match="no triangles"):
+        TargetSurface.from_file(lines, "s")

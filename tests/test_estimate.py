@@ -1,0 +1,498 @@
+"""Estimation layer: recovery of E on the two-sphere scene (the paper's Table 1), parallel
+reproducibility, history / checkpoint / resume, the optimizer's modes and options, and the
+``femreg estimate`` / ``femreg table1`` commands.
+
+Coarse meshes only (mesh size 0.8, ~2.1k dofs) so the file runs in about a minute.
+Every test is collective: all ranks call the same functions in the same order; files are
+read on every rank only after a barrier.
+
+The paper's setup (targets from a prescribed inward displacement, initial forces from a
+Dirichlet solve) goes through ``ForwardProblem.solve_prescribed``, which crashes on more than
+one rank (conftest.PRESCRIBED_GHOST_BUG): those tests carry ``prescribed_parallel_xfail``.
+The tests with pressure targets and zero initial forces avoid it and run on any rank count.
+"""
+
+import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
+
+import json
+import math
+from pathlib import Path
+
+from mpi4py import MPI
+
+import numpy as np
+import pytest
+
+from conftest import prescribed_parallel_xfail
+
+from femreg_fenicsx import cli
+from femreg_fenicsx import mesh as meshmod
+from femreg_fenicsx.exceptions import FemregError, SceneError
+from femreg_fenicsx.experiments import PAPER_TABLE1, synthetic_targets, table1, table1_case
+from femreg_fenicsx.forward import ForwardProblem
+from femreg_fenicsx.optimizer import EstimateOptions, estimate
+from femreg_fenicsx.reduced import ReducedFunctional
+from femreg_fenicsx.report import table1_markdown, table1_plot
+
+H = 0.8  # two-sphere mesh size of this file (2139 dofs with Debian's gmsh 4.8)
+
+
+@pytest.fixture(scope="module")
+def md(sphere_mesh):
+    """The two-sphere MeshData at mesh size H on COMM_WORLD (from the session .msh)."""
+    return sphere_mesh(H)
+
+
+def _make_rf(meshdata, *, true_E: float, initial_E: float,
+             pressure: float | None = None) -> ReducedFunctional:
+    """The reduced functional of one Table 1 case, built as table1_case builds it (targets
+    from an inward displacement of 0.75), or with targets from a uniform ``pressure``
+    (no prescribed-displacement solve). Collective."""
+    scene = meshmod.two_spheres_scene(E_inner=initial_E, mesh_size=H)
+    load = {"inward": 0.75} if pressure is None else {"inward": None, "pressure": pressure}
+    targets = synthetic_targets(scene, meshdata, E_true={"inner": true_E}, **load)
+    return ReducedFunctional(ForwardProblem(scene, meshdata), targets)
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    MPI.COMM_WORLD.Barrier()
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _no_wall(records: list[dict]) -> list[dict]:
+    """JSON round trip without ``wall_s`` (rank 0 writes its own clock; other ranks' in-memory
+    records carry theirs)."""
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in json.loads(json.dumps(records))]
+
+
+def _bcast_exists(path: Path) -> bool:
+    """Whether ``path`` exists, as rank 0 sees it (the same answer on every rank)."""
+    comm = MPI.COMM_WORLD
+    comm.Barrier()
+    return bool(comm.bcast(path.exists() if comm.rank == 0 else None, root=0))
+
+
+# --- recovery ------------------------------------------------------------------------------------
+
+@prescribed_parallel_xfail
+def test_table1_two_cases_within_one_percent(shared_tmp):
+    """true 100 from 200 and true 1000 from 1500 recovered within 1 %; table1.json, the
+    markdown beside the paper's and the plot are written."""
+    comm = MPI.COMM_WORLD
+    rows = table1(comm, mesh_size=H, true_E=[100, 1000], initial_E=[200, 1500],
+                  outdir=shared_tmp)
+    assert [r["true_E"] for r in rows] == [100.0, 1000.0]
+    for r in rows:
+        assert r["reason"] == "converged", r
+        assert abs(r["rel_error"]) < 0.01, r
+        assert math.isclose(r["rel_error"], (r["recovered_E"] - r["true_E"]) / r["true_E"])
+        assert 1 <= r["iterations"] < 100
+    # the same recovered E on every rank (scipy runs redundantly on each)
+    assert comm.allgather(rows[0]["recovered_E"]) == [rows[0]["recovered_E"]] * comm.size
+
+    comm.Barrier()
+    data = json.loads((shared_tmp / "table1.json").read_text())
+    assert data["mesh_size"] == H and data["ranks"] == comm.size
+    assert [c["true_E"] for c in data["cases"]] == [100.0, 1000.0]
+    assert data["cases"][1]["recovered_E"] == pytest.approx(rows[1]["recovered_E"], rel=1e-12)
+    assert data["paper"]["true_E"] == PAPER_TABLE1["true_E"]
+    # per-case estimation histories (outdir/case_E<true>/history.jsonl)
+    hist = _read_jsonl(shared_tmp / "case_E100" / "history.jsonl")
+    assert hist[-1]["iteration"] == rows[0]["iterations"]
+
+    md_text = table1_markdown(rows, PAPER_TABLE1)
+    assert "Ours:" in md_text and "The paper (Table 1):" in md_text
+    assert f"{rows[0]['recovered_E']:.3f}" in md_text
+    assert "Total iterations 176;" in md_text  # the paper's nine cases: 100+33+11+8+5+6+4+5+4
+    png = shared_tmp / "table1_two.png"
+    table1_plot(png, rows, PAPER_TABLE1, comm)
+    assert _bcast_exists(png)
+    if comm.rank == 0:
+        assert png.stat().st_size > 5000
+
+
+def _serial_on_rank0(fn):
+    """fn() on rank 0 only (COMM_SELF work: nothing collective on COMM_WORLD), broadcast."""
+    comm = MPI.COMM_WORLD
+    out = fn() if comm.rank == 0 else None
+    return comm.bcast(out, root=0)
+
+
+@pytest.mark.mpi
+def test_serial_equals_parallel_pressure_targets(sphere_msh, md):
+    """Pressure targets, zero initial forces (no prescribed-displacement solve): the
+    recovered E on COMM_WORLD equals a COMM_SELF run on the same .msh to 1e-8."""
+    comm = MPI.COMM_WORLD
+    if comm.size == 1:
+        pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
+    opts = EstimateOptions(initial_forces="zero")
+
+    def run(meshdata):
+        rf = _make_rf(meshdata, true_E=100.0, initial_E=200.0, pressure=1.0)
+        res = estimate(rf, opts)
+        out = {"E": res.E["inner"], "iterations": res.iterations, "phi": res.phi,
+               "dofs": rf.fp.dofs}
+        rf.fp.destroy()
+        return out
+
+    par = run(md)
+    ser = _serial_on_rank0(lambda: run(meshmod.load(sphere_msh(H), MPI.COMM_SELF)))
+    assert par["dofs"] == ser["dofs"] and par["iterations"] == ser["iterations"]
+    assert abs(par["E"] - ser["E"]) <= 1e-8 * abs(ser["E"]), (par, ser)
+    assert par["phi"] == pytest.approx(ser["phi"], rel=1e-5, abs=1e-12)
+    assert abs(par["E"] - 100.0) < 1.0
+
+
+@pytest.mark.mpi
+@prescribed_parallel_xfail
+def test_serial_equals_parallel(sphere_msh, md):
+    """The paper's setup: the recovered E on COMM_WORLD equals a serial (COMM_SELF) run on
+    the same .msh. (With solve_prescribed given a ghosted right-hand side, 2 ranks gave
+    99.95951424397 against 99.95951424178 serial here: 2e-11 relative.)"""
+    comm = MPI.COMM_WORLD
+    if comm.size == 1:
+        pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
+    opts = EstimateOptions()
+    rec_par, res_par, rf = table1_case(md, true_E=100.0, initial_E=200.0, mesh_size=H,
+                                       options=opts)
+    rf.fp.destroy()
+    serial = None
+    if comm.rank == 0:  # COMM_SELF work on rank 0 only: nothing collective on COMM_WORLD
+        md_self = meshmod.load(sphere_msh(H), MPI.COMM_SELF)
+        rec_ser, res_ser, rf_s = table1_case(md_self, true_E=100.0, initial_E=200.0,
+                                             mesh_size=H, options=opts)
+        rf_s.fp.destroy()
+        serial = {"E": rec_ser["recovered_E"], "iterations": rec_ser["iterations"],
+                  "phi": res_ser.phi, "dofs": rec_ser["dofs"]}
+    serial = comm.bcast(serial, root=0)
+    assert rec_par["dofs"] == serial["dofs"]
+    assert rec_par["iterations"] == serial["iterations"]
+    assert abs(rec_par["recovered_E"] - serial["E"]) <= 1e-8 * abs(serial["E"]), (rec_par, serial)
+    assert res_par.phi == pytest.approx(serial["phi"], rel=1e-5, abs=1e-12)
+
+
+# --- history, checkpoint, resume -----------------------------------------------------------------
+
+@prescribed_parallel_xfail
+def test_history_checkpoint_and_resume(md, shared_tmp):
+    """A run stopped after 5 iterations ("killed") keeps its history and checkpoint; resuming
+    continues the numbering and ends where an uninterrupted run ends.
+
+    The resumed run starts with an empty L-BFGS memory and a Dirichlet-to-Neumann scaling
+    taken at the resumed E, so it does not retrace the uninterrupted path exactly: the final E
+    is compared to the uninterrupted one only loosely (both within 0.1 % of the truth).
+    """
+    comm = MPI.COMM_WORLD
+    full_dir, run_dir = shared_tmp / "full", shared_tmp / "run"
+
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0)
+    full = estimate(rf, EstimateOptions(), outdir=full_dir)
+    rf.fp.destroy()
+    assert full.reason == "converged"
+    full_hist = _read_jsonl(full_dir / "history.jsonl")
+    assert _no_wall(full_hist) == _no_wall(full.history)  # what is on disk is the history
+    assert [r["iteration"] for r in full_hist] == list(range(full.iterations + 1))
+    keys = {"iteration", "trial", "block", "phi", "grad_E_norm", "grad_F_norm", "E", "E_ratio",
+            "rms_error", "wall_s"}
+    assert all(keys <= set(r) for r in full_hist)
+    assert full_hist[0]["block"] == "initial" and full_hist[0]["E"]["inner"] == 200.0
+    assert all(r["block"] == "EF" for r in full_hist[1:])
+    assert all(r["E_ratio"]["inner"] == pytest.approx(r["E"]["inner"] / 10.0) for r in full_hist)
+    walls = [r["wall_s"] for r in full_hist]
+    assert walls == sorted(walls)
+
+    # "killed" after 5 iterations
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0)
+    killed = estimate(rf, EstimateOptions(max_iterations=5), outdir=run_dir)
+    rf.fp.destroy()
+    assert killed.reason == "max_iterations" and killed.iterations == 5
+    assert _bcast_exists(run_dir / "state.npz")
+    first = _read_jsonl(run_dir / "history.jsonl")
+    assert [r["iteration"] for r in first] == [0, 1, 2, 3, 4, 5]
+    for a, b in zip(first, full_hist):  # deterministic: the same first iterates
+        assert a["E"]["inner"] == pytest.approx(b["E"]["inner"], rel=1e-10)
+    comm.Barrier()
+    if comm.rank == 0:
+        with np.load(run_dir / "state.npz") as z:
+            assert int(z["iteration"]) == 5
+            assert z["x"][0] == pytest.approx(first[-1]["E"]["inner"], rel=1e-14)
+
+    # a new process would rebuild everything: a fresh forward problem and functional
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0)
+    resumed = estimate(rf, EstimateOptions(), outdir=run_dir, resume=True)
+    rf.fp.destroy()
+    assert resumed.reason == "converged"
+    hist = _read_jsonl(run_dir / "history.jsonl")
+    assert [r["iteration"] for r in hist] == list(range(resumed.iterations + 1))
+    assert hist[:6] == first  # the killed run's records are kept as they were
+    assert "initial" not in {r["block"] for r in hist[6:]}  # no restart record
+    assert _no_wall(resumed.history) == _no_wall(hist)
+    assert resumed.timings["total_s"] >= first[-1]["wall_s"]
+    E_full, E_res = full.E["inner"], resumed.E["inner"]
+    assert abs(E_full - 100.0) < 0.1 and abs(E_res - 100.0) < 0.1, (E_full, E_res)
+    assert abs(E_res - E_full) / E_full < 1e-3
+
+
+def test_resume_without_checkpoint_raises(md, shared_tmp):
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0, pressure=1.0)
+    with pytest.raises(FemregError, match="checkpoint"):
+        estimate(rf, EstimateOptions(), outdir=shared_tmp / "nothing_here", resume=True)
+    rf.fp.destroy()
+
+
+# --- modes and options ---------------------------------------------------------------------------
+
+def _runs(blocks: list[str]) -> list[tuple[str, int]]:
+    out: list[tuple[str, int]] = []
+    for b in blocks:
+        if out and out[-1][0] == b:
+            out[-1] = (b, out[-1][1] + 1)
+        else:
+            out.append((b, 1))
+    return out
+
+
+@prescribed_parallel_xfail
+def test_alternating_mode_records_blocks(md):
+    """The paper's alternation: F and E blocks of at most block_iterations, F first; Φ falls
+    and E moves from 200 towards the true 100 (slowly: the paper's mode is not converged
+    after 12 iterations)."""
+    opts = EstimateOptions(mode="alternating", block_iterations=3, max_iterations=12)
+    rec, res, rf = table1_case(md, true_E=100.0, initial_E=200.0, mesh_size=H, options=opts)
+    rf.fp.destroy()
+    assert res.iterations == 12 and res.reason == "max_iterations"
+    assert res.history[0]["block"] == "initial"
+    blocks = [r["block"] for r in res.history[1:]]
+    assert set(blocks) == {"F", "E"}
+    runs = _runs(blocks)
+    assert runs[0][0] == "F"
+    assert all(n <= 3 for _, n in runs), runs
+    assert all(a[0] != b[0] for a, b in zip(runs, runs[1:]))
+    # E is constant during F blocks, forces during E blocks
+    for prev, r in zip(res.history, res.history[1:]):
+        if r["block"] == "F":
+            assert r["E"]["inner"] == prev["E"]["inner"]
+        else:
+            assert r["F_norm"] == pytest.approx(prev["F_norm"], rel=1e-12)
+    phis = [r["phi"] for r in res.history]
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(phis, phis[1:]))
+    assert phis[-1] < 0.5 * phis[0]
+    assert 100.0 < res.E["inner"] < 200.0
+
+
+@prescribed_parallel_xfail
+def test_paper_stopping_rule(md):
+    """stopping="paper": |∂Φ/∂E| < 1e-7 |E| and |∂Φ/∂F| < 1e-4 |F| at the last iterate;
+    a looser rule than the scaled one here, still within 1 %."""
+    opts = EstimateOptions(stopping="paper", max_iterations=100)
+    rec, res, rf = table1_case(md, true_E=100.0, initial_E=200.0, mesh_size=H, options=opts)
+    rf.fp.destroy()
+    assert res.reason == "converged"
+    assert abs(rec["rel_error"]) < 0.01
+    last = res.history[-1]
+    assert last["grad_E_norm"] < 1e-7 * last["E"]["inner"]
+    assert last["grad_F_norm"] < 1e-4 * last["F_norm"]
+    # not met one iteration earlier (else it would have stopped there)
+    prev = res.history[-2]
+    assert not (prev["grad_E_norm"] < 1e-7 * prev["E"]["inner"]
+                and prev["grad_F_norm"] < 1e-4 * prev["F_norm"])
+
+
+@prescribed_parallel_xfail
+def test_two_trial_records_two_trials(md):
+    """two_trial: a second trial from the recovered E with fresh initial forces."""
+    opts = EstimateOptions(two_trial=True, lnE_step_tol=1e-3, f_step_tol=1e-2)  # quicker
+    rec, res, rf = table1_case(md, true_E=100.0, initial_E=200.0, mesh_size=H, options=opts)
+    rf.fp.destroy()
+    assert [t["trial"] for t in res.trials] == [1, 2]
+    assert sum(t["iterations"] for t in res.trials) == res.iterations
+    assert {r["trial"] for r in res.history} == {1, 2}
+    starts = [r for r in res.history if r["block"] == "initial"]
+    assert [r["trial"] for r in starts] == [1, 2]
+    # trial 2 starts from trial 1's E, at trial 1's last iteration number (not advanced)
+    end1 = [r for r in res.history if r["trial"] == 1][-1]
+    assert starts[1]["E"]["inner"] == pytest.approx(res.trials[0]["E"]["inner"], rel=1e-12)
+    assert starts[1]["iteration"] == end1["iteration"]
+    assert res.trials[1]["E"]["inner"] == res.E["inner"]
+    assert abs(rec["rel_error"]) < 0.01
+
+
+@pytest.mark.parametrize("kwargs, name", [
+    ({"mode": "paper"}, "mode"),
+    ({"stopping": "gradient"}, "stopping"),
+    ({"block_iterations": 0}, "block_iterations"),
+    ({"max_iterations": -3}, "max_iterations"),
+    ({"max_iterations": 2.5}, "max_iterations"),
+    ({"maxcor": 0}, "maxcor"),
+    ({"e_gradient_tol": 0.0}, "e_gradient_tol"),
+    ({"f_gradient_tol": -1e-4}, "f_gradient_tol"),
+    ({"lnE_step_tol": float("nan")}, "lnE_step_tol"),
+    ({"f_step_tol": float("inf")}, "f_step_tol"),
+    ({"E_min_ratio": "small"}, "E_min_ratio"),
+    ({"initial_forces": "pressure"}, "initial_forces"),
+    ({"force_variables": "strain"}, "force_variables"),
+])
+def test_bad_options_raise_scene_error(kwargs, name):
+    with pytest.raises(SceneError, match=name) as info:
+        EstimateOptions(**kwargs)
+    assert repr(next(iter(kwargs.values())))[:4] in str(info.value)
+
+
+def test_zero_initial_forces_pressure_targets(md):
+    """initial_forces="zero" in joint mode with pressure targets: no prescribed solve
+    anywhere, so this is the estimation test that runs on several ranks. (Regression: the
+    force scale of all-zero forces used to read an unassigned variable, fixed in dce522e.)
+    The first iteration cannot move E (u = 0, so ∂Φ/∂E = 0); the scaled rule then stops
+    within 0.4 % here, looser than with the paper's initial forces."""
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0, pressure=1.0)
+    res = estimate(rf, EstimateOptions(initial_forces="zero"))
+    rf.fp.destroy()
+    assert res.reason == "converged"
+    assert res.history[0]["F_norm"] == 0.0 and res.history[0]["grad_E_norm"] == 0.0
+    assert abs(res.E["inner"] - 100.0) / 100.0 < 0.01, res.E
+    assert res.history[-1]["phi"] < 1e-3 * res.history[0]["phi"]
+    comm = MPI.COMM_WORLD
+    assert comm.allgather(res.E["inner"]) == [res.E["inner"]] * comm.size
+
+
+def test_resume_parallel_safe(md, shared_tmp):
+    """Checkpoint and resume with pressure targets and zero initial forces (runs on any
+    rank count): stopped at 3, resumed to 6; the numbering continues and the first records
+    are kept."""
+    run_dir = shared_tmp / "run"
+    opts = {"initial_forces": "zero"}
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0, pressure=1.0)
+    first = estimate(rf, EstimateOptions(max_iterations=3, **opts), outdir=run_dir)
+    rf.fp.destroy()
+    on_disk = _read_jsonl(run_dir / "history.jsonl")
+    assert [r["iteration"] for r in on_disk] == [0, 1, 2, 3]
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0, pressure=1.0)
+    res = estimate(rf, EstimateOptions(max_iterations=6, **opts), outdir=run_dir, resume=True)
+    rf.fp.destroy()
+    assert res.iterations == 6 and res.reason == "max_iterations"
+    hist = _read_jsonl(run_dir / "history.jsonl")
+    assert [r["iteration"] for r in hist] == list(range(7))
+    assert hist[:4] == on_disk
+    assert _no_wall(on_disk) == _no_wall(first.history)
+    assert _no_wall(res.history) == _no_wall(hist)
+
+
+# --- the command line ----------------------------------------------------------------------------
+
+def _scene_toml(path: Path, msh: Path) -> Path:
+    """The shipped spheres.toml, but on the coarse test mesh."""
+    text = (femreg_fenicsx_root() / "meshes" / "spheres.toml").read_text()
+    text = text.replace('file = "spheres.msh"', f'file = "{msh}"')
+    assert str(msh) in text
+    if MPI.COMM_WORLD.rank == 0:
+        path.write_text(text)
+    MPI.COMM_WORLD.Barrier()
+    return path
+
+
+def femreg_fenicsx_root() -> Path:
+    return Path(femreg_fenicsx.__file__).resolve().parents[1]
+
+
+def _subcommand_has(command: str, option: str) -> bool:
+    """Whether ``femreg COMMAND`` accepts ``option``."""
+    import argparse  # noqa: PLC0415
+
+    parser = cli.build_parser()
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction) and command in action.choices:
+            return option in action.choices[command]._option_string_actions
+    return False
+
+
+@prescribed_parallel_xfail
+def test_cli_table1_outputs(shared_tmp, capsys):
+    """femreg table1 cut to 3 iterations a case (and to two cases where --cases exists):
+    json, markdown beside the paper's, plot."""
+    out = shared_tmp / "t1"
+    args = ["table1", "-o", str(out), "--mesh-size", str(H), "--max-iterations", "3"]
+    cases = PAPER_TABLE1["true_E"], PAPER_TABLE1["initial_E"]
+    if _subcommand_has("table1", "--cases"):  # a newer option: only two cases then
+        args += ["--cases", "100,450"]
+        cases = [100, 450], [200, 500]
+    assert cli.main(args) == 0
+    comm = MPI.COMM_WORLD
+    comm.Barrier()
+    data = json.loads((out / "table1.json").read_text())
+    assert [c["true_E"] for c in data["cases"]] == list(cases[0])
+    assert [c["initial_E"] for c in data["cases"]] == list(cases[1])
+    assert all(c["iterations"] <= 3 for c in data["cases"])
+    assert all(set(c) >= {"recovered_E", "rel_error", "seconds"} for c in data["cases"])
+    assert data["options"]["max_iterations"] == 3 and data["ranks"] == comm.size
+    text = (out / "table1.md").read_text()
+    assert f"mesh size {H}" in text and "The paper (Table 1):" in text
+    assert text.count("\n| 450 | 500 |") == 2  # our row and the paper's
+    assert (out / "table1.png").stat().st_size > 5000
+    if comm.rank == 0:
+        assert "Table 1: two spheres" in capsys.readouterr().out
+
+
+@prescribed_parallel_xfail
+def test_cli_estimate_outputs_and_resume(sphere_msh, shared_tmp, capsys):
+    """femreg estimate: stopped after 4 iterations, then --resume to convergence."""
+    comm = MPI.COMM_WORLD
+    scene = _scene_toml(shared_tmp / "spheres_coarse.toml", sphere_msh(H))
+    out = shared_tmp / "est"
+    args = ["estimate", str(scene), "-o", str(out), "--synthetic-inward", "0.75",
+            "--true-E", "inner=150"]
+    assert cli.main(args + ["--max-iterations", "4"]) == 0
+    comm.Barrier()
+    r4 = json.loads((out / "result.json").read_text())
+    assert r4["iterations"] == 4 and r4["reason"] == "max_iterations"
+    assert len(_read_jsonl(out / "history.jsonl")) == 5
+
+    assert cli.main(args + ["--resume"]) == 0
+    comm.Barrier()
+    res = json.loads((out / "result.json").read_text())
+    for key in ("E", "E_ratio", "iterations", "phi", "rms_error", "history", "timings", "dofs",
+                "ranks", "dolfinx_version"):
+        assert key in res, key
+    assert res["reason"] == "converged" and res["iterations"] > 4
+    assert res["ranks"] == comm.size and res["dofs"] > 1000
+    assert res["E"]["outer"] == 10.0
+    assert abs(res["E"]["inner"] - 150.0) / 150.0 < 0.01, res["E"]
+    assert res["E_ratio"]["inner"] == pytest.approx(res["E"]["inner"] / 10.0)
+    assert res["history"][:5] == r4["history"]
+    assert [h["iteration"] for h in res["history"]] == list(range(res["iterations"] + 1))
+    assert _read_jsonl(out / "history.jsonl") == res["history"]
+    for name in ("displacement.xdmf", "displacement.h5", "convergence.png"):
+        assert (out / name).stat().st_size > 0, name
+    if comm.rank == 0:
+        printed = capsys.readouterr().out
+        assert "converged after" in printed and "E[inner] = " in printed
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--synthetic-inward", "0.75", "--true-E", "inner=150", "--max-iterations", "0"],
+     "max_iterations"),
+    (["--synthetic-inward", "0.75", "--true-E", "nosuch=150"], "nosuch"),
+    (["--synthetic-inward", "0.75", "--true-E", "inner"], "NAME=VALUE"),
+    ([], "no targets"),
+    (["--synthetic-inward", "0.75", "--target", "inner_surface=x.stl"], "not both"),
+])
+def test_cli_estimate_errors_write_nothing(sphere_msh, shared_tmp, capsys, extra, message):
+    scene = _scene_toml(shared_tmp / "s.toml", sphere_msh(H))
+    out = shared_tmp / "never"
+    assert cli.main(["estimate", str(scene), "-o", str(out), *extra]) == 2
+    assert not _bcast_exists(out)
+    if MPI.COMM_WORLD.rank == 0:
+        printed = capsys.readouterr().out
+        assert "femreg: error:" in printed and message in printed, printed
+
+
+def test_cli_bad_scene_and_mesh_size_write_nothing(shared_tmp, capsys):
+    out = shared_tmp / "never"
+    assert cli.main(["estimate", str(shared_tmp / "missing.toml"), "-o", str(out),
+                     "--synthetic-inward", "0.75"]) == 2
+    assert cli.main(["table1", "-o", str(out), "--mesh-size", "-1"]) == 2
+    assert cli.main(["table1", "-o", str(out), "--block-iterations", "0"]) == 2
+    assert not _bcast_exists(out)
+    if MPI.COMM_WORLD.rank == 0:
+        printed = capsys.readouterr().out
+        assert "missing.toml" in printed and "--mesh-size = -1" in printed
+        assert "block_iterations" in printed

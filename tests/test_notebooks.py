@@ -1,0 +1,49 @@
+"""The notebooks (jupytext ``.py`` files in notebooks/) are regression tests: each is run as a
+script in a subprocess with this Python and ``FEMREG_QUICK=1``, and its ``RESULT`` line is
+checked. Serial only (the subprocess is a fresh one-rank MPI job)."""
+
+import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import clean_mpi_env
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOKS = REPO / "notebooks"
+
+
+def _run(name: str, tmp_path: Path) -> dict[str, float]:
+    env = clean_mpi_env()
+    env.update({"FEMREG_QUICK": "1", "FEMREG_NOTEBOOK_OUT": str(tmp_path),
+                "PYTHONPATH": os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(
+                    os.pathsep), "MPLBACKEND": "Agg"})
+    proc = subprocess.run([sys.executable, str(NOTEBOOKS / name)], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
+    assert len(lines) == 1, proc.stdout[-3000:]
+    return {k: float(v) for k, v in re.findall(r"(\w+)=([-+0-9.eE]+)", lines[0])}
+
+
+@pytest.mark.serial
+def test_notebook_table1(tmp_path):
+    r = _run("table1.py", tmp_path)
+    assert r["cases"] == 3
+    assert 0 <= r["max_rel_error"] < 0.01
+    assert r["iterations"] >= 3 and r["dofs"] > 1000
+    assert (tmp_path / "table1.png").stat().st_size > 5000
+
+
+@pytest.mark.serial
+def test_notebook_sensitivity(tmp_path):
+    r = _run("sensitivity.py", tmp_path)
+    # dr/dE is hundreds of times larger at E 20-50 than at 700-1000 (the paper's reading)
+    assert r["slope_ratio_inner"] > 50 and r["slope_ratio_outer"] > 50
+    assert r["linearity_error"] < 0.02
+    assert (tmp_path / "sensitivity.png").stat().st_size > 5000

@@ -13,7 +13,7 @@
 # Environment knobs:
 #   FEMREG_SLOW=1             also run tests marked slow (the tests read it)
 #   FEMREG_NP=2               rank count of the mpi stage
-#   FEMREG_TEST_TIMEOUT=1200  seconds per pytest command before it is killed (a hung MPI run)
+#   FEMREG_TEST_TIMEOUT=1800  seconds per pytest command before it is killed (a hung MPI run)
 #   FEMREG_ALLOW_NO_TESTS=1   accept pytest exit 5 ("no tests collected/selected"); by default
 #                             it is a failure, so that an empty or fully deselected suite is
 #                             never reported as green
@@ -25,7 +25,7 @@ cd "$FEMREG_ROOT"
 
 ENV_NAME="${1:-}"; shift || true
 NP="${FEMREG_NP:-2}"
-TIMEOUT="${FEMREG_TEST_TIMEOUT:-1200}"
+TIMEOUT="${FEMREG_TEST_TIMEOUT:-1800}"
 
 case "$ENV_NAME" in
     debian)

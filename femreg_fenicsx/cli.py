@@ -177,6 +177,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if not files and args.synthetic_inward is None:
         raise FemregError("no targets: give --target NAME=FILE for each moving surface, or "
                           "--synthetic-inward D (with --true-E NAME=VALUE)")
+    if args.resume and not (Path(args.output) / "state.npz").is_file():
+        raise FemregError(f"--resume: no checkpoint {str(Path(args.output) / 'state.npz')!r}")
     comm = MPI.COMM_WORLD
     targets = {name: TargetSurface.from_file(path, name) for name, path in files.items()}
     md = meshmod.for_scene(scene, comm)

@@ -51,19 +51,21 @@ def inward_radial(magnitude: float, center: Sequence[float] = (0.0, 0.0, 0.0)):
 
 
 def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, float],
-                      inward: float | None = 0.75, pressure: float | None = None,
+                      inward: float | None = None, pressure: float | None = None,
                       noise: float = 0.0, seed: int = 0) -> dict[str, TargetSurface]:
     """Targets from a forward run with the true E: the deformed moving surfaces.
 
     The load is an inward radial displacement of ``inward`` on the force boundaries (the
-    paper's 0.75), or a uniform ``pressure``. ``meshdata`` may be a finer mesh than the one
+    paper's 0.75, the default when neither is given), or a uniform ``pressure``. ``meshdata`` may be a finer mesh than the one
     used for estimation (no inverse crime). ``noise``: standard deviation of Gaussian noise
     added to every target vertex (same on all ranks: seeded).
     """
+    if inward is not None and pressure is not None:
+        raise FemregError("synthetic_targets: give at most one of inward and pressure")
+    if inward is None and pressure is None:
+        inward = 0.75
     fp = ForwardProblem(scene.with_E(dict(E_true)), meshdata,
                         options_prefix="femreg_target_")
-    if (inward is None) == (pressure is None):
-        raise FemregError("synthetic_targets: give exactly one of inward and pressure")
     if inward is not None:
         u, _ = fp.solve_prescribed({b.name: inward_radial(inward)
                                     for b in scene.boundaries_with("force")})

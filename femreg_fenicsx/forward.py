@@ -72,6 +72,56 @@ SOLVERS: dict[str, dict[str, object]] = {
 }
 # MUMPS null-pivot detection for floating bodies (the default threshold misses modes).
 _NULL_PIVOT_OPTIONS = {"mat_mumps_icntl_24": 1, "mat_mumps_cntl_3": 1e-8}
+FLOATING = ("support", "null-pivots")
+
+
+def _support_dofs(V: dolfinx.fem.FunctionSpace) -> tuple[np.ndarray, np.ndarray]:
+    """A statically determinate 3-2-1 support: six dofs at three far-apart vertices that
+    remove all rigid-body motion. Returns (owned local dof indices, their global indices) of
+    this rank's share. Collective; the same choice for any partition."""
+    comm = V.mesh.comm
+    im = V.dofmap.index_map
+    n = im.size_local
+    X = V.tabulate_dof_coordinates()[:n, :3]
+    ids = block_node_ids(V)[:n]
+    c = comm.allreduce(X.sum(axis=0), op=MPI.SUM) / max(im.size_global, 1)
+
+    def farthest(score: np.ndarray) -> np.ndarray:
+        # ties broken by node id so the choice does not depend on the partition
+        k = int(np.lexsort((ids, -score))[0]) if n else -1
+        cand = (float(score[k]), -int(ids[k]), X[k].tolist()) if n else (-np.inf, 0, [0.0] * 3)
+        best = max(comm.allgather(cand))
+        return np.array(best[2])
+
+    A = farthest(np.linalg.norm(X - c, axis=1))
+    B = farthest(np.linalg.norm(X - A, axis=1))
+    ab = (B - A) / np.linalg.norm(B - A)
+    C = farthest(np.linalg.norm(np.cross(X - A, ab), axis=1))
+    normal = np.cross(B - A, C - A)
+    pins = [(A, [0, 1, 2]), (B, list(np.argsort(np.abs(B - A))[:2])),
+            (C, [int(np.argmax(np.abs(normal)))])]
+    # the six constraints must remove the six rigid modes
+    R = []
+    for P, comps in pins:
+        r = P - c
+        modes = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-r[1], r[0], 0],
+                          [0, -r[2], r[1]], [r[2], 0, -r[0]]], dtype=float)  # (6 modes, 3)
+        R.extend(modes[:, k] for k in comps)
+    sv = np.linalg.svd(np.array(R), compute_uv=False)
+    if sv[-1] < 1e-8 * sv[0]:
+        raise SolverError("could not find a 3-2-1 support for the floating scene")
+    local, glob = [], []
+    first = im.local_range[0]
+    for P, comps in pins:
+        hit = np.flatnonzero(np.all(np.isclose(X, P, rtol=0, atol=1e-12 * (1 + np.abs(P).max())),
+                                    axis=1))
+        if len(hit):
+            b = int(hit[0])
+            local += [3 * b + k for k in comps]
+            glob += [3 * (first + b) + k for k in comps]
+    if comm.allreduce(len(local), op=MPI.SUM) != 6:
+        raise SolverError("3-2-1 support: the chosen vertices are not owned exactly once")
+    return np.array(local, dtype=np.int32), np.array(glob, dtype=np.int32)
 
 
 def rigid_body_modes(V: dolfinx.fem.FunctionSpace) -> list[PETSc.Vec]:
@@ -130,11 +180,17 @@ class ForwardProblem:
         solver: Key of :data:`SOLVERS` (``"mumps"`` default, ``"cg-gamg"``).
         petsc_options: Extra PETSc options (override the solver's).
         options_prefix: PETSc options prefix of this problem's KSP.
+        floating: Treatment of floating scenes with MUMPS: ``"support"`` (default: factorize K
+            with a statically determinate 3-2-1 support, exact for equilibrated loads,
+            deterministic in parallel) or ``"null-pivots"`` (MUMPS null-pivot detection).
         reuse: After a change of E: ``"refactor"`` (numeric refactorization, default) or
             ``"krylov"``: CG on K(E_new) preconditioned by the kept factorization of
             K(E_old), falling back to refactorization when it needs more than
             ``krylov_max_it`` iterations. Both are exact to solver tolerance.
         krylov_rtol, krylov_max_it: Tolerance and iteration cap of the ``"krylov"`` route.
+        krylov_refactor_its: When a kept-factorization CG solve needed more iterations than
+            this, the next solve at a new E refactorizes first (the old factorization has
+            become a poor preconditioner).
 
     Attributes:
         V: P1 vector displacement space.
@@ -150,7 +206,10 @@ class ForwardProblem:
                  law: ConstitutiveLaw = isotropic_stress, solver: str = "mumps",
                  petsc_options: Mapping[str, object] | None = None,
                  options_prefix: str = "femreg_forward_", reuse: str = "refactor",
-                 krylov_rtol: float = 1e-12, krylov_max_it: int = 30) -> None:
+                 krylov_rtol: float = 1e-12, krylov_max_it: int = 30,
+                 krylov_refactor_its: int = 12, floating: str = "support") -> None:
+        if floating not in FLOATING:
+            raise SceneError(f"floating = {floating!r}, expected one of {FLOATING}")
         if solver not in SOLVERS:
             raise SceneError(f"solver = {solver!r}, expected one of {sorted(SOLVERS)}")
         if reuse not in ("refactor", "krylov"):
@@ -170,6 +229,7 @@ class ForwardProblem:
         self._node_ids = block_node_ids(self.V)
         self.floating = scene.is_floating
         self.stats = Stats()
+        self._option_keys: dict[str, list[str]] = {}
         self._triangles: dict[str, np.ndarray] = {}
         self._boundary_nodes: dict[str, NodeSet] = {}
 
@@ -214,21 +274,32 @@ class ForwardProblem:
         # rigid-body modes: null space of floating scenes, near-null space for AMG
         self._rigid = rigid_body_modes(self.V)
         self._nullspace = PETSc.NullSpace().create(vectors=self._rigid, comm=self.comm)
-        for M in (self.K, self._K_fact):
-            if self.floating:
-                M.setNullSpace(self._nullspace)
-            M.setNearNullSpace(self._nullspace)
 
         # solver with its own options prefix
         self.solver = solver
         opts = dict(SOLVERS[solver])
-        if self.floating and solver == "mumps":
+        self.floating_treatment = floating if (self.floating and solver == "mumps") else None
+        self._pins_local = self._pins_global = np.zeros(0, dtype=np.int32)
+        if self.floating_treatment == "null-pivots":
             opts.update(_NULL_PIVOT_OPTIONS)
+        elif self.floating_treatment == "support":
+            self._pins_local, self._pins_global = _support_dofs(self.V)
+            self._K_fact.setOption(PETSc.Mat.Option.KEEP_NONZERO_PATTERN, True)
+        self._work = self.K.createVecLeft()
+        # KSPSolve projects right-hand sides and solutions off an attached null space: right
+        # for K and for CG on K_fact, wrong for K_fact with a 3-2-1 support (not singular).
+        for M in (self.K, self._K_fact):
+            if self.floating and not (M is self._K_fact and self.floating_treatment == "support"):
+                M.setNullSpace(self._nullspace)
+            M.setNearNullSpace(self._nullspace)
         opts.update(petsc_options or {})
         self._prefix = options_prefix
         self.ksp = self._make_ksp(opts, options_prefix)
         self.reuse = reuse
         self._krylov = self._make_krylov(krylov_rtol, krylov_max_it) if reuse == "krylov" else None
+        self._krylov_refactor_its = krylov_refactor_its
+        self._krylov_stale = False  # the last CG solve was slow: refactorize at the next E
+        self._krylov_E: np.ndarray | None = None  # E of the last CG solve
         self.treatment = self._describe()
         self._E = np.array([s.E for s in scene.subdomains], dtype=np.float64)
         self._fact_E: np.ndarray | None = None
@@ -244,7 +315,16 @@ class ForwardProblem:
         for k, v in opts.items():
             options[f"{prefix}{k}"] = ("true" if v else "false") if isinstance(v, bool) else v
         ksp.setFromOptions()
+        # PETSc options are global: they are removed once the solver is set up (MUMPS reads
+        # its own at the first factorization), so they cannot leak into later problems.
+        self._option_keys.setdefault(prefix, []).extend(f"{prefix}{k}" for k in opts)
         return ksp
+
+    def _release_options(self, prefix: str) -> None:
+        options = PETSc.Options()
+        for key in self._option_keys.pop(prefix, []):
+            if options.hasName(key):
+                options.delValue(key)
 
     def _make_krylov(self, rtol: float, max_it: int) -> PETSc.KSP:
         """CG on K whose preconditioner is the kept factorization (of ``_K_fact``)."""
@@ -252,7 +332,7 @@ class ForwardProblem:
 
         class _KeptLU:
             def apply(self, pc: PETSc.PC, x: PETSc.Vec, y: PETSc.Vec) -> None:
-                fwd.ksp.solve(x, y)
+                fwd._lu_solve(x, y)
 
         ksp = self._make_ksp({"ksp_type": "cg", "ksp_rtol": rtol, "ksp_atol": 0.0,
                               "ksp_max_it": max_it, "ksp_norm_type": "unpreconditioned"},
@@ -262,12 +342,18 @@ class ForwardProblem:
         self._kept_lu = _KeptLU()  # petsc4py keeps no reference to the context
         pc.setPythonContext(self._kept_lu)
         ksp.setOperators(self.K)
+        self._release_options(self._prefix + "krylov_")
         return ksp
 
     def _describe(self) -> str:
         if not self.floating:
             return (f"fixed boundaries {[b.name for b in self.scene.boundaries_with('fixed')]}: "
                     f"nonsingular, {self.solver}")
+        if self.floating_treatment == "support":
+            return ("floating (no fixed boundary): rigid-body null space; loads equilibrated, "
+                    "MUMPS on K with a 3-2-1 support (six dofs at three vertices; exact for "
+                    "equilibrated loads), rigid motion removed from the solution "
+                    "(pseudo-inverse)")
         if self.solver == "mumps":
             return ("floating (no fixed boundary): rigid-body null space; loads equilibrated, "
                     "MUMPS null-pivot detection (ICNTL(24)=1, CNTL(3)=1e-8), rigid motion "
@@ -315,13 +401,17 @@ class ForwardProblem:
         """(Re)factorize K(E) now; returns the seconds it took. Collective."""
         t0 = time.perf_counter()
         self.K.copy(self._K_fact, PETSc.Mat.Structure.SAME_NONZERO_PATTERN)
+        if self.floating_treatment == "support":
+            self._K_fact.zeroRowsColumns(self._pins_global, diag=1.0)
         self.ksp.setOperators(self._K_fact)
         self.ksp.setUp()
+        self._release_options(self._prefix)
         dt = time.perf_counter() - t0
         self.stats.factorizations += 1
         self.stats.factorize_s += dt
         self._fact_E = self._E.copy()
-        if self.floating and self.solver == "mumps":
+        self._krylov_stale = False
+        if self.floating_treatment == "null-pivots":
             F = self.ksp.getPC().getFactorMatrix()
             self.null_pivots = int(F.getMumpsInfog(28))
             if self.null_pivots != 6:
@@ -363,7 +453,8 @@ class ForwardProblem:
         if x is None:
             x = self.K.createVecLeft()
         current = self._fact_E is not None and np.array_equal(self._fact_E, self._E)
-        if not current and self._krylov is not None and self._fact_E is not None:
+        if (not current and self._krylov is not None and self._fact_E is not None
+                and not (self._krylov_stale and not np.array_equal(self._krylov_E, self._E))):
             if self._solve_krylov(b, x):
                 if self.floating:
                     self._nullspace.remove(x)
@@ -372,15 +463,24 @@ class ForwardProblem:
         if not current:
             self.factorize()
         t0 = time.perf_counter()
-        self.ksp.solve(b, x)
+        self._lu_solve(b, x)
         self.stats.solve_s += time.perf_counter() - t0
         self.stats.solves += 1
-        reason = self.ksp.getConvergedReason()
-        if reason < 0:
-            raise SolverError(f"linear solve diverged (KSP reason {reason})")
         if self.floating:
             self._nullspace.remove(x)
         return x
+
+    def _lu_solve(self, b: PETSc.Vec, x: PETSc.Vec) -> None:
+        """x = (kept factorization)⁻¹ b; with a 3-2-1 support the pinned rows get b = 0."""
+        if len(self._pins_global) or self.floating_treatment == "support":
+            b.copy(self._work)
+            arr = self._work.getArray()
+            arr[self._pins_local] = 0.0
+            b = self._work
+        self.ksp.solve(b, x)
+        reason = self.ksp.getConvergedReason()
+        if reason < 0:
+            raise SolverError(f"linear solve diverged (KSP reason {reason})")
 
     def _solve_krylov(self, b: PETSc.Vec, x: PETSc.Vec) -> bool:
         """CG with the kept factorization of K(E_old) as preconditioner; False if too slow."""
@@ -390,6 +490,8 @@ class ForwardProblem:
         self._krylov.solve(b, x)
         its = self._krylov.getIterationNumber()
         ok = self._krylov.getConvergedReason() > 0
+        self._krylov_E = self._E.copy()
+        self._krylov_stale = its > self._krylov_refactor_its
         self.stats.krylov_s += time.perf_counter() - t0
         self.stats.krylov_iterations += its
         if ok:
@@ -513,6 +615,7 @@ class ForwardProblem:
         x = A.createVecLeft()
         t0 = time.perf_counter()
         ksp.solve(b, x)
+        self._release_options(self._prefix + "dirichlet_")
         self.stats.factorize_s += time.perf_counter() - t0
         self.stats.factorizations += 1
         r = self.K.createVecLeft()
@@ -557,7 +660,9 @@ class ForwardProblem:
 
     def destroy(self) -> None:
         """Free PETSc objects (collective)."""
-        objs = [self.ksp, self.K, self._K_fact, self._bc_diag, *self.K_j, *self._rigid,
+        for prefix in list(self._option_keys):
+            self._release_options(prefix)
+        objs = [self.ksp, self.K, self._K_fact, self._bc_diag, self._work, *self.K_j, *self._rigid,
                 self._nullspace]
         if self._krylov is not None:
             objs.append(self._krylov)
@@ -588,6 +693,7 @@ class DirichletToNeumann:
         self.ksp = fp._make_ksp(dict(SOLVERS["mumps"]), fp._prefix + "dtn_")
         self.ksp.setOperators(self.KD)
         self.ksp.setUp()
+        fp._release_options(fp._prefix + "dtn_")
         self._w = self.K0.createVecLeft()
         self._r = self.K0.createVecLeft()
         self._u = self.K0.createVecLeft()

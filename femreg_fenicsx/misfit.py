@@ -56,12 +56,16 @@ class TargetSurface:
         vertices: (n, 3) coordinates.
         triangles: (m, 3) vertex indices.
         source: Where it came from (for messages).
+        closed: Require a closed surface (every edge in exactly two triangles). Only
+            targets of open moving surfaces (e.g. a box face) may set False; an edge in
+            more than two triangles is refused either way.
     """
 
     name: str
     vertices: np.ndarray
     triangles: np.ndarray
     source: str = "array"
+    closed: bool = True
 
     def __post_init__(self) -> None:
         V = np.ascontiguousarray(self.vertices, dtype=np.float64)
@@ -87,9 +91,9 @@ class TargetSurface:
                               f"first {bad[:5].tolist()}")
         edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
         _, counts = np.unique(edges, axis=0, return_counts=True)
-        if np.any(counts != 2):
-            n_open = int(np.sum(counts == 1))
-            n_multi = int(np.sum(counts > 2))
+        n_open = int(np.sum(counts == 1))
+        n_multi = int(np.sum(counts > 2))
+        if n_multi or (self.closed and n_open):
             raise TargetError(f"{where}: surface is not closed: {n_open} boundary edge(s), "
                               f"{n_multi} edge(s) shared by more than two triangles")
 
@@ -155,9 +159,13 @@ def sphere_target(name: str, radius: float, center: Sequence[float] = (0.0, 0.0,
 
 def target_from_displacement(name: str, coords: np.ndarray, triangles: np.ndarray,
                              displacement: np.ndarray) -> TargetSurface:
-    """The deformed surface (coords + displacement) with the same triangles."""
+    """The deformed surface (coords + displacement) with the same triangles; open when the
+    moving surface itself is open (e.g. a face of a box)."""
+    F = np.asarray(triangles)
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
     return TargetSurface(name=name, vertices=np.asarray(coords) + np.asarray(displacement),
-                         triangles=triangles, source="forward run")
+                         triangles=F, source="forward run", closed=bool(np.all(counts == 2)))
 
 
 # --- exact closest points ---------------------------------------------------------------------
@@ -328,10 +336,12 @@ class DistanceMap:
         P = np.asarray(P, dtype=float).reshape(-1, 3)
         n = np.array(self.values.shape[:3])
         s = (P - self.origin) / self.spacing
-        outside = np.any((s < 0) | (s > n - 1), axis=1)
+        tol = 1e-9  # the grid's own last node must not be refused for a rounding ulp
+        outside = np.any((s < -tol) | (s > n - 1 + tol), axis=1)
         if np.any(outside):
             raise TargetError(f"distance map {self.name!r}: {int(outside.sum())} point(s) outside "
                               f"the grid [{self.origin}, {self.origin + (n - 1) * self.spacing}]")
+        s = np.clip(s, 0, n - 1)
         i0 = np.minimum(np.floor(s).astype(int), n - 2)
         t = s - i0
         d = np.zeros((len(P), 3))

@@ -276,6 +276,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     opts = options or EstimateOptions()
     comm = rf.fp.comm
     out = Path(outdir) if outdir is not None else None
+    if resume and out is None:
+        raise FemregError("estimate: resume=True needs the outdir of the run to resume")
     rec = _Recorder(out, comm, resume)
     t_start = time.perf_counter()
     E_ref = rf.fp.scene.reference.E
@@ -380,6 +382,8 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     else:
         blocks = [b for b in ("F", "E") if (b == "F" and rf.n_F) or (b == "E" and rf.n_E)]
 
+    comm = rf.fp.comm
+
     def record(xk: np.ndarray, block: str, advance: bool = True) -> None:
         phi, g = rf.value_and_gradient(xk)
         counter["it"] += int(advance)
@@ -390,8 +394,8 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
              "grad_F_norm": float(np.linalg.norm(g[rf.F_slice])),
              "F_norm": float(np.linalg.norm(xk[rf.F_slice])),
              "E": E, "E_ratio": {k: v / E_ref for k, v in E.items()},
-             "rms_error": rf.rms(xk),
-             "wall_s": counter["elapsed0"] + time.perf_counter() - t_start}
+             "rms_error": rf.rms(xk),  # wall time of rank 0, the same on every rank:
+             "wall_s": comm.bcast(counter["elapsed0"] + time.perf_counter() - t_start, root=0)}
         rec.add(r, xk, {"trial": trial, "elapsed": r["wall_s"],
                         "trials": json.dumps(trials)})
         log.info("it %4d %s  phi %.6e  rms %.3e  |dE| %.2e  |dF| %.2e  E %s", r["iteration"],

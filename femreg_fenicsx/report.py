@@ -220,10 +220,12 @@ def table1_plot(path: Path | str, rows: list[dict[str, Any]], paper: Mapping[str
     ax[0].set_xlabel("true inner E (outer E = 10)")
     ax[0].set_ylabel("relative error of recovered E [%]")
     ax[0].legend()
-    ax[1].bar(np.arange(len(paper["true_E"])) - 0.2, paper["iterations"], 0.4, label="paper")
-    ax[1].bar(np.arange(len(rows)) + 0.2, [r["iterations"] for r in rows], 0.4,
+    cases = sorted(set(paper["true_E"]) | {r["true_E"] for r in rows})
+    pos = {e: i for i, e in enumerate(cases)}
+    ax[1].bar([pos[e] - 0.2 for e in paper["true_E"]], paper["iterations"], 0.4, label="paper")
+    ax[1].bar([pos[r["true_E"]] + 0.2 for r in rows], [r["iterations"] for r in rows], 0.4,
               label="femreg_fenicsx")
-    ax[1].set_xticks(np.arange(len(rows)), [f"{r['true_E']:g}" for r in rows])
+    ax[1].set_xticks(range(len(cases)), [f"{e:g}" for e in cases])
     ax[1].set_xlabel("true inner E")
     ax[1].set_ylabel("L-BFGS-B iterations")
     ax[1].legend()

@@ -16,7 +16,10 @@ FEMREG_WHEEL_SYSLIBS=(libglu1-mesa libxcursor1 libxft2 libxinerama1 libgomp1)
 # Pinned so that a new ruff release cannot turn CI red on unchanged code; bump deliberately.
 FEMREG_RUFF_SPEC="${FEMREG_RUFF_SPEC:-ruff==0.17.7}"
 # PyPI packages of the wheel stack (scripts/setup-wheel.sh).
-FEMREG_WHEEL_PIP=(dolfinx-solver-real gmsh scipy pytest matplotlib meshio)
+FEMREG_WHEEL_PIP=(dolfinx-solver-real gmsh scipy pytest matplotlib meshio libigl)
+# Optional PyPI packages for the Debian venv, installed under the Debian-pinned constraints
+# (libigl: AABB-tree closest points; without it femreg_fenicsx uses its exact scipy fallback).
+FEMREG_VENV_OPTIONAL_PIP=(libigl)
 
 FEMREG_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export FEMREG_ROOT

@@ -25,7 +25,7 @@ else
 fi
 
 # Skip pip when nothing it depends on changed since the last successful run.
-stamp_now="$( { cat pyproject.toml; dpkg-query -W "${FEMREG_HOST_PKGS[@]}"; "$VPY" -V; echo "$FEMREG_RUFF_SPEC"; } | sha256sum | cut -d' ' -f1)"
+stamp_now="$( { cat pyproject.toml; dpkg-query -W "${FEMREG_HOST_PKGS[@]}"; "$VPY" -V; echo "$FEMREG_RUFF_SPEC" "${FEMREG_VENV_OPTIONAL_PIP[*]}"; } | sha256sum | cut -d' ' -f1)"
 STAMP="$VENV/.femreg-setup-stamp"
 if [ -f "$STAMP" ] && [ "$(cat "$STAMP")" = "$stamp_now" ] && [ -x "$VENV/bin/ruff" ] \
    && "$VPY" -c 'import femreg_fenicsx' 2>/dev/null; then
@@ -61,6 +61,10 @@ PY
     log "pip: femreg_fenicsx (editable, --no-deps) and ruff into $VENV"
     "$VPY" -m pip install -q -c "$CONSTRAINTS" --no-deps -e .
     "$VPY" -m pip install -q -c "$CONSTRAINTS" "$FEMREG_RUFF_SPEC"
+    for pkg in "${FEMREG_VENV_OPTIONAL_PIP[@]}"; do
+        "$VPY" -m pip install -q -c "$CONSTRAINTS" "$pkg" \
+            || log "optional $pkg not installable under Debian's pins: using the fallback"
+    done
     printf '%s\n' "$stamp_now" > "$STAMP"
 fi
 

@@ -70,7 +70,8 @@ class CompositeSphere:
         """u_r(r)."""
         A, B, C = self.coefficients
         r = np.asarray(r, dtype=float)
-        return np.where(r <= self.a, A * r, B * r + C / np.maximum(r, 1e-300) ** 2)
+        shell = np.where(r > self.a, r, 1.0)  # no division at r = 0
+        return np.where(r <= self.a, A * r, B * r + C / shell**2)
 
     def displacement(self, x: np.ndarray) -> np.ndarray:
         """Displacement vectors at points x of shape (n, 3)."""

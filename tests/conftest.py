@@ -231,12 +231,6 @@ def write_permuted_msh(src: Path, dst: Path, seed: int = 0) -> Path:
 # solve_prescribed passed a non-ghosted right-hand side to apply_lifting (heap corruption on
 # more than one rank); fixed in commit e366738. tests/test_estimate.py still imports these
 # names, so they stay, as a no-op decorator, until that file drops them.
-PRESCRIBED_GHOST_BUG = "fixed in e366738: solve_prescribed now lifts into a ghosted vector"
-
-
-def prescribed_parallel_xfail(test):
-    """No-op (the bug it marked is fixed)."""
-    return test
 
 
 # --- child MPI jobs -----------------------------------------------------------------------------

@@ -7,9 +7,8 @@ Every test is collective: all ranks call the same functions in the same order; f
 read on every rank only after a barrier.
 
 The paper's setup (targets from a prescribed inward displacement, initial forces from a
-Dirichlet solve) goes through ``ForwardProblem.solve_prescribed``, which crashes on more than
-one rank (conftest.PRESCRIBED_GHOST_BUG): those tests carry ``prescribed_parallel_xfail``.
-The tests with pressure targets and zero initial forces avoid it and run on any rank count.
+Dirichlet solve) and a setup with pressure targets and zero initial forces both run on any
+rank count.
 """
 
 import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
@@ -23,7 +22,6 @@ from mpi4py import MPI
 import numpy as np
 import pytest
 
-from conftest import prescribed_parallel_xfail
 
 from femreg_fenicsx import cli
 from femreg_fenicsx import mesh as meshmod
@@ -74,7 +72,6 @@ def _bcast_exists(path: Path) -> bool:
 
 # --- recovery ------------------------------------------------------------------------------------
 
-@prescribed_parallel_xfail
 def test_table1_two_cases_within_one_percent(shared_tmp):
     """true 100 from 200 and true 1000 from 1500 recovered within 1 %; table1.json, the
     markdown beside the paper's and the plot are written."""
@@ -144,7 +141,6 @@ def test_serial_equals_parallel_pressure_targets(sphere_msh, md):
 
 
 @pytest.mark.mpi
-@prescribed_parallel_xfail
 def test_serial_equals_parallel(sphere_msh, md):
     """The paper's setup: the recovered E on COMM_WORLD equals a serial (COMM_SELF) run on
     the same .msh. (With solve_prescribed given a ghosted right-hand side, 2 ranks gave
@@ -173,7 +169,6 @@ def test_serial_equals_parallel(sphere_msh, md):
 
 # --- history, checkpoint, resume -----------------------------------------------------------------
 
-@prescribed_parallel_xfail
 def test_history_checkpoint_and_resume(md, shared_tmp):
     """A run stopped after 5 iterations ("killed") keeps its history and checkpoint; resuming
     continues the numbering and ends where an uninterrupted run ends.
@@ -252,7 +247,6 @@ def _runs(blocks: list[str]) -> list[tuple[str, int]]:
     return out
 
 
-@prescribed_parallel_xfail
 def test_alternating_mode_records_blocks(md):
     """The paper's alternation: F and E blocks of at most block_iterations, F first; Φ falls
     and E moves from 200 towards the true 100 (slowly: the paper's mode is not converged
@@ -280,7 +274,6 @@ def test_alternating_mode_records_blocks(md):
     assert 100.0 < res.E["inner"] < 200.0
 
 
-@prescribed_parallel_xfail
 def test_paper_stopping_rule(md):
     """stopping="paper": |∂Φ/∂E| < 1e-7 |E| and |∂Φ/∂F| < 1e-4 |F| at the last iterate;
     a looser rule than the scaled one here, still within 1 %."""
@@ -298,7 +291,6 @@ def test_paper_stopping_rule(md):
                 and prev["grad_F_norm"] < 1e-4 * prev["F_norm"])
 
 
-@prescribed_parallel_xfail
 def test_two_trial_records_two_trials(md):
     """two_trial: a second trial from the recovered E with fresh initial forces."""
     opts = EstimateOptions(two_trial=True, lnE_step_tol=1e-3, f_step_tol=1e-2)  # quicker
@@ -405,7 +397,6 @@ def _subcommand_has(command: str, option: str) -> bool:
     return False
 
 
-@prescribed_parallel_xfail
 def test_cli_table1_outputs(shared_tmp, capsys):
     """femreg table1 cut to 3 iterations a case (and to two cases where --cases exists):
     json, markdown beside the paper's, plot."""
@@ -432,7 +423,6 @@ def test_cli_table1_outputs(shared_tmp, capsys):
         assert "Table 1: two spheres" in capsys.readouterr().out
 
 
-@prescribed_parallel_xfail
 def test_cli_estimate_outputs_and_resume(sphere_msh, shared_tmp, capsys):
     """femreg estimate: stopped after 4 iterations, then --resume to convergence."""
     comm = MPI.COMM_WORLD

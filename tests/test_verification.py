@@ -122,10 +122,6 @@ def test_analytic_solution_satisfies_its_conditions():
                                -2.0 * np.array([1.0, 3.0, 3.75]) / (3 * kappa), rtol=1e-12)
 
 
-@pytest.mark.xfail(reason="femreg_fenicsx/analytic.py:73 radial_displacement: "
-                   "np.maximum(r, 1e-300) ** 2 underflows to 0, so r = 0 (the centre) "
-                   "raises a divide-by-zero RuntimeWarning (value is right: np.where picks A r)",
-                   strict=True)
 def test_radial_displacement_at_centre_without_warning():
     import warnings  # noqa: PLC0415
 

@@ -147,9 +147,7 @@ def build(builder: str, comm: MPI.Comm, *, msh_file: Path | str | None = None,
         try:
             BUILDERS[builder](**params)
             if msh_file is not None:
-                Path(msh_file).parent.mkdir(parents=True, exist_ok=True)
-                gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
-                gmsh.write(str(msh_file))
+                _write_current(msh_file)
         except (SceneError, TypeError) as e:
             err = str(e)
     err = comm.bcast(err, root=0)
@@ -157,12 +155,24 @@ def build(builder: str, comm: MPI.Comm, *, msh_file: Path | str | None = None,
         if comm.rank == 0:
             gmsh.finalize()
         raise SceneError(f"mesh builder {builder!r}: {err}")
+    return _distribute(comm)
+
+
+def _distribute(comm: MPI.Comm) -> MeshData:
+    """The current gmsh model (on rank 0) as a distributed mesh; finalizes gmsh."""
     try:
         msh, ct, ft = compat.gmsh_model_to_mesh(gmsh.model if comm.rank == 0 else None, comm, 0)
     finally:
         if comm.rank == 0:
             gmsh.finalize()
     return MeshData(msh, ct, ft)
+
+
+def _write_current(path: Path | str) -> None:
+    """Write the current gmsh model's mesh as MSH 4.1."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+    gmsh.write(str(path))
 
 
 def _gmsh_start() -> None:
@@ -181,12 +191,7 @@ def load(path: Path | str, comm: MPI.Comm) -> MeshData:
         _gmsh_start()
         gmsh.model.add("from_file")
         gmsh.merge(str(path))
-    try:
-        msh, ct, ft = compat.gmsh_model_to_mesh(gmsh.model if comm.rank == 0 else None, comm, 0)
-    finally:
-        if comm.rank == 0:
-            gmsh.finalize()
-    return MeshData(msh, ct, ft)
+    return _distribute(comm)
 
 
 def write_msh(builder: str, path: Path | str, **params: Any) -> Path:
@@ -196,9 +201,7 @@ def write_msh(builder: str, path: Path | str, **params: Any) -> Path:
     try:
         gmsh.model.add(builder)
         BUILDERS[builder](**params)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
-        gmsh.write(str(path))
+        _write_current(path)
     finally:
         gmsh.finalize()
     return path

@@ -97,20 +97,23 @@ def cmd_forward(args: argparse.Namespace) -> int:
         fns = {b.name: _radial(center, args.inward) for b in scene.boundaries_with("force")}
         u, _ = fp.solve_prescribed(fns)
         load = {"inward_displacement": args.inward, "center": list(center)}
+        treatment = (f"displacement prescribed on {sorted(fns)} (Dirichlet, nonsingular), "
+                     f"{fp.solver}")
     else:
         p = 1.0 if args.pressure is None else args.pressure
         u = fp.solve_forces(fp.pressure_forces(p))
         load = {"pressure": p}
+        treatment = fp.treatment
     summary = {
         "scene": scene.name, "load": load, "dofs": fp.dofs, "ranks": comm.size,
-        "E": fp.E_dict(), "treatment": fp.treatment,
+        "E": fp.E_dict(), "treatment": treatment,
         "surfaces": {n: surface_summary(fp, u, n) for n in fp.surfaces},
         "timings": {"mesh_s": t_mesh, **fp.stats.as_dict()},
         "versions": compat.versions(),
     }
     write_json(out / "result.json", summary, comm)
     write_displacement(out / "displacement.xdmf", fp.to_function(u))
-    _say(f"{scene.name}: {fp.dofs} dofs on {comm.size} rank(s); {fp.treatment}")
+    _say(f"{scene.name}: {fp.dofs} dofs on {comm.size} rank(s); {treatment}")
     for name, s in summary["surfaces"].items():
         _say(f"  {name}: mean |u| {s['mean_abs_u']:.6g}, mean radial u {s['mean_radial_u']:.6g}")
     _say(f"wrote {out / 'result.json'} and {out / 'displacement.xdmf'}")

@@ -248,8 +248,9 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-iterations", type=int, default=300)
     p.add_argument("--block-iterations", type=int, default=5)
     p.add_argument("--two-trial", action="store_true", help="the paper's two-trial scheme")
-    p.add_argument("--reuse", default="refactor", choices=["refactor", "krylov"],
-                   help="after an E change: refactorize, or CG preconditioned by the kept factorization")
+    p.add_argument("--reuse", default="krylov", choices=["refactor", "krylov"],
+                   help="after an E change: CG preconditioned by the kept factorization of the "
+                        "old E (default; refactorizes when that gets slow), or always refactorize")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -86,7 +86,7 @@ def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, 
 
 def table1_case(meshdata: MeshData, *, true_E: float, initial_E: float, mesh_size: float,
                 options: EstimateOptions | None = None, target_meshdata: MeshData | None = None,
-                noise: float = 0.0, outdir: Path | None = None, reuse: str = "refactor",
+                noise: float = 0.0, outdir: Path | None = None, reuse: str = "krylov",
                 E_outer: float = 10.0) -> tuple[dict[str, Any], EstimationResult, ReducedFunctional]:
     """One column of Table 1: recover the inner E from targets made with ``true_E``."""
     t0 = time.perf_counter()
@@ -108,7 +108,7 @@ def table1(comm: MPI.Comm, *, mesh_size: float = 0.5,
            true_E: Sequence[float] = PAPER_TABLE1["true_E"],
            initial_E: Sequence[float] = PAPER_TABLE1["initial_E"],
            options: EstimateOptions | None = None, target_mesh_size: float | None = None,
-           noise: float = 0.0, reuse: str = "refactor",
+           noise: float = 0.0, reuse: str = "krylov",
            outdir: Path | None = None) -> list[dict[str, Any]]:
     """The paper's Table 1 on our solver. Writes ``table1.json`` as each case finishes."""
     from femreg_fenicsx.report import write_json  # noqa: PLC0415

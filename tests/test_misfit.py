@@ -273,9 +273,6 @@ def test_map_reproduces_nodes_and_affine_fields(sphere4, sphere4_maps):
     np.testing.assert_allclose(JP, np.broadcast_to(A, JP.shape), atol=1e-11)
 
 
-@pytest.mark.xfail(reason="femreg_fenicsx/misfit.py DistanceMap.__call__: the outside test "
-                   "`s > n - 1` has no tolerance, so the grid's own last nodes "
-                   "(origin + (n-1) h) are rejected when rounding puts s a few ulp above n - 1")
 def test_map_accepts_its_own_last_grid_node(sphere4_maps):
     dmap = sphere4_maps[0.2]
     n = np.array(dmap.values.shape[:3])

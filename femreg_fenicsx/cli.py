@@ -183,11 +183,13 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.resume and not (Path(args.output) / "state.npz").is_file():
         raise FemregError(f"--resume: no checkpoint {str(Path(args.output) / 'state.npz')!r}")
     comm = MPI.COMM_WORLD
-    targets = {name: TargetSurface.from_file(path, name) for name, path in files.items()}
+    targets = {name: TargetSurface.from_file(path, name).smoothed(args.smooth_targets)
+               for name, path in files.items()}
     md = meshmod.for_scene(scene, comm)
     if args.synthetic_inward is not None:
         scene.with_E(true_E)  # validates the names
-        targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward)
+        targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward,
+                                    smooth=args.smooth_targets)
     fp = ForwardProblem(scene, md, reuse=args.reuse)
     rf = ReducedFunctional(fp, targets)
     out = _prepare_outdir(args.output)
@@ -223,13 +225,16 @@ def cmd_table1(args: argparse.Namespace) -> int:
             raise FemregError(f"--cases: {unknown} are not Table 1 cases {true_E}")
         pairs = [(t, i) for t, i in zip(true_E, init_E) if t in wanted]
         true_E, init_E = [p[0] for p in pairs], [p[1] for p in pairs]
+    smooth = args.smooth_targets
+    if smooth is None:  # targets from another mesh are faceted differently: smooth them
+        smooth = 2 if args.target_mesh_size else 0
     out = _prepare_outdir(args.output)
     comm = MPI.COMM_WORLD
     _say(f"Table 1: two spheres, mesh size {args.mesh_size}, {comm.size} rank(s), "
          f"mode {opts.mode}, stopping {opts.stopping}")
     rows = table1(comm, mesh_size=args.mesh_size, true_E=true_E, initial_E=init_E,
                   options=opts, target_mesh_size=args.target_mesh_size, noise=args.noise,
-                  reuse=args.reuse, outdir=out)
+                  reuse=args.reuse, smooth=smooth, outdir=out)
     text = (f"# Table 1 (mesh size {args.mesh_size}, {rows[0]['dofs']} dofs"
             + (f", targets from mesh size {args.target_mesh_size}" if args.target_mesh_size else "")
             + (f", noise {args.noise}" if args.noise else "") + ")\n\n"
@@ -290,6 +295,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--true-E", action="append", metavar="NAME=VALUE",
                    help="true E of a subdomain for synthetic targets")
     e.add_argument("--resume", action="store_true", help="continue from DIR's checkpoint")
+    e.add_argument("--smooth-targets", type=int, default=0, metavar="LEVELS",
+                   help="refine targets onto PN-triangle patches (removes their facet bias)")
     _add_estimate_options(e)
     e.set_defaults(func=cmd_estimate)
 
@@ -298,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mesh-size", type=float, default=0.5)
     t.add_argument("--target-mesh-size", type=float, help="targets from another (finer) mesh")
     t.add_argument("--noise", type=float, default=0.0, help="Gaussian noise on target vertices")
+    t.add_argument("--smooth-targets", type=int, default=None, metavar="LEVELS",
+                   help="refine targets onto PN-triangle patches, removing their facet bias "
+                        "(default 2 with --target-mesh-size, else 0)")
     t.add_argument("--with-1000", action="store_true", help="add the case true E = 1000")
     t.add_argument("--cases", help="only these true E values, comma separated (e.g. 50,450)")
     _add_estimate_options(t)

@@ -117,11 +117,74 @@ class TargetSurface:
         V, F = _merge_duplicates(np.asarray(m.points, dtype=float)[:, :3], np.concatenate(tris))
         return cls(name=name, vertices=V, triangles=F, source=str(path))
 
+    def smoothed(self, levels: int = 2) -> TargetSurface:
+        """This surface refined onto its PN-triangle patches (see :func:`pn_refine`)."""
+        if levels < 1:
+            return self
+        V, F = pn_refine(self.vertices, self.triangles, levels)
+        return TargetSurface(name=self.name, vertices=V, triangles=F, closed=self.closed,
+                             source=f"{self.source}, PN-smoothed x{4**levels}")
+
     def write(self, path: Path | str) -> None:
         """Write with meshio (format from the file suffix)."""
         import meshio  # noqa: PLC0415
 
         meshio.write_points_cells(str(path), self.vertices, [("triangle", self.triangles)])
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unit vertex normals, independent of triangle orientation: the dominant eigenvector of
+    the area-weighted sum of n nᵀ over the incident triangles (the sign is arbitrary)."""
+    fn = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])  # |fn| = 2 area
+    area = np.linalg.norm(fn, axis=1)
+    n = fn / area[:, None]
+    M = np.zeros((len(V), 3, 3))
+    outer = area[:, None, None] * n[:, :, None] * n[:, None, :]
+    for k in range(3):
+        np.add.at(M, F[:, k], outer)
+    return np.linalg.eigh(M)[1][:, :, -1]
+
+
+def pn_refine(V: np.ndarray, F: np.ndarray, levels: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Refine a triangle surface onto its PN-triangle (curved point–normal, Vlachos et al.
+    2001) cubic patches: each triangle becomes 4**levels, sampled on the patch.
+
+    The patches interpolate the vertices and are continuous across edges, and approximate a
+    smooth surface to O(h³) instead of the O(h²) of flat triangles: vertices of a moving
+    surface that lie on the smooth organ surface are no longer biased by the target's facets.
+    """
+    N = vertex_normals(V, F)
+    P1, P2, P3 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    N1, N2, N3 = N[F[:, 0]], N[F[:, 1]], N[F[:, 2]]
+
+    def edge(Pi: np.ndarray, Pj: np.ndarray, Ni: np.ndarray) -> np.ndarray:
+        w = np.einsum("ij,ij->i", Pj - Pi, Ni)
+        return (2 * Pi + Pj - w[:, None] * Ni) / 3
+
+    b210, b120 = edge(P1, P2, N1), edge(P2, P1, N2)
+    b021, b012 = edge(P2, P3, N2), edge(P3, P2, N3)
+    b102, b201 = edge(P3, P1, N3), edge(P1, P3, N1)
+    Em = (b210 + b120 + b021 + b012 + b102 + b201) / 6
+    b111 = Em + (Em - (P1 + P2 + P3) / 3) / 2
+    n = 2 ** int(levels)
+    ij = [(i, j) for i in range(n + 1) for j in range(n + 1 - i)]
+    index = {p: k for k, p in enumerate(ij)}
+    bary = np.array([((n - i - j) / n, i / n, j / n) for i, j in ij])  # weights of P1, P2, P3
+    a, b, c = bary[:, 0][:, None, None], bary[:, 1][:, None, None], bary[:, 2][:, None, None]
+    pts = (P1 * a**3 + P2 * b**3 + P3 * c**3 + 3 * b210 * a**2 * b + 3 * b120 * a * b**2
+           + 3 * b201 * a**2 * c + 3 * b021 * b**2 * c + 3 * b102 * a * c**2
+           + 3 * b012 * b * c**2 + 6 * b111 * a * b * c)  # (samples, triangles, 3)
+    local = []
+    for i in range(n):
+        for j in range(n - i):
+            local.append((index[(i, j)], index[(i + 1, j)], index[(i, j + 1)]))
+            if i + j < n - 1:
+                local.append((index[(i + 1, j)], index[(i + 1, j + 1)], index[(i, j + 1)]))
+    local = np.array(local)
+    m, s = len(F), len(ij)
+    verts = pts.transpose(1, 0, 2).reshape(-1, 3)  # triangle-major
+    tris = (local[None, :, :] + s * np.arange(m)[:, None, None]).reshape(-1, 3)
+    return _merge_duplicates(verts, tris)
 
 
 def _merge_duplicates(V: np.ndarray, F: np.ndarray, tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialis
 import meshio
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from conftest import match_points
 
 from femreg_fenicsx import ForwardProblem, TargetError
@@ -451,3 +452,26 @@ def test_from_file_errors(tmp_path):
     meshio.write_points_cells(str(lines), V, [("line", F[:, :2])])
     with pytest.raises(TargetError, match="no triangles"):
         TargetSurface.from_file(lines, "s")
+
+
+# --- PN-triangle smoothing of targets --------------------------------------------------------
+
+def test_pn_smoothing_interpolates_and_removes_facet_bias():
+    """Refined PN patches keep the original vertices, stay closed, and put points of the
+    smooth surface much closer to the target than flat triangles do (O(h³) vs O(h²))."""
+    target = sphere_target("s", 3.0, subdivisions=3)
+    rng = np.random.default_rng(11)
+    d = rng.standard_normal((3000, 3))
+    P = 3.0 * d / np.linalg.norm(d, axis=1)[:, None]  # points on the smooth sphere
+    flat = np.linalg.norm(P - closest_points(P, target)[0], axis=1).mean()
+    smooth = target.smoothed(2)
+    assert smooth.closed and len(smooth.triangles) == 16 * len(target.triangles)
+    # every original vertex is a vertex of the refined surface
+    dist, _ = cKDTree(smooth.vertices).query(target.vertices)
+    assert dist.max() < 1e-12
+    pn = np.linalg.norm(P - closest_points(P, smooth)[0], axis=1).mean()
+    assert pn < flat / 8
+    # orientation of the input triangles does not matter
+    flipped = TargetSurface("s", target.vertices, target.triangles[:, [0, 2, 1]])
+    np.testing.assert_allclose(np.sort(flipped.smoothed(1).vertices, axis=0),
+                               np.sort(target.smoothed(1).vertices, axis=0), atol=1e-12)

@@ -40,8 +40,6 @@ import importlib.util
 import json
 import logging
 import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -72,33 +70,7 @@ def tmax(dt: float) -> float:
     return comm.allreduce(dt, op=MPI.MAX)
 
 
-def machine_info() -> dict[str, object]:
-    info: dict[str, object] = {"cpu_model": platform.processor() or "unknown",
-                               "nproc": os.cpu_count()}
-    try:
-        models = [ln.split(":", 1)[1].strip() for ln in
-                  Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name")]
-        if models:
-            info["cpu_model"] = models[0]
-        for ln in Path("/proc/meminfo").read_text().splitlines():
-            if ln.startswith("MemTotal"):
-                info["mem_total_gib"] = round(int(ln.split()[1]) / 2**20, 1)
-    except OSError:
-        pass
-    vers = {k: str(v).replace("\x00", "").strip()
-            for k, v in femreg_fenicsx.compat.versions().items()}
-    vers["femreg_fenicsx"] = femreg_fenicsx.__version__
-    import scipy  # noqa: PLC0415
-    vers["scipy"] = scipy.__version__
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True,
-                                cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = None
-    return {"versions": vers, "machine": info, "ranks": comm.size, "hostname": platform.node(),
-            "python_executable": sys.executable, "git_commit": commit,
-            "closest_point_backend": closest_point_backend()}
+from _machine import machine_info  # noqa: E402  (shared with the other benchmarks)
 
 
 def default_env() -> str:

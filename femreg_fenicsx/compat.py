@@ -209,7 +209,8 @@ def versions() -> dict[str, str]:
     import platform  # noqa: PLC0415
 
     petsc = ".".join(str(v) for v in PETSc.Sys.getVersion())
-    mpi_lib = MPI.Get_library_version().strip().splitlines()[0]
+    # Open MPI's library version string ends in a NUL character
+    mpi_lib = MPI.Get_library_version().replace("\x00", "").strip().splitlines()[0]
     return {
         "dolfinx": DOLFINX_VERSION,
         "petsc": petsc,

@@ -3,6 +3,7 @@
 import femreg_fenicsx  # noqa: I001  (first: the PyPI wheel must initialise before petsc4py)
 
 import datetime
+import importlib.util
 import os
 import platform
 import subprocess
@@ -16,22 +17,59 @@ from femreg_fenicsx.misfit import closest_point_backend
 comm = MPI.COMM_WORLD
 
 
-def machine_info() -> dict[str, object]:
-    info: dict[str, object] = {"cpu_model": platform.processor() or "unknown",
-                               "nproc": os.cpu_count()}
+def cpu_info() -> dict[str, object]:
+    info: dict[str, object] = {"cpu_model": platform.processor() or "unknown"}
     try:
-        models = [ln.split(":", 1)[1].strip() for ln in
-                  Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name")]
+        text = Path("/proc/cpuinfo").read_text()
+        models = [ln.split(":", 1)[1].strip() for ln in text.splitlines()
+                  if ln.startswith("model name")]
         if models:
             info["cpu_model"] = models[0]
+        flags = [ln for ln in text.splitlines() if ln.startswith("flags")]
+        if flags:
+            fl = set(flags[0].split(":", 1)[1].split())
+            info["avx2"] = "avx2" in fl
+            info["avx512f"] = "avx512f" in fl
+    except OSError:
+        pass
+    try:
         for ln in Path("/proc/meminfo").read_text().splitlines():
             if ln.startswith("MemTotal"):
                 info["mem_total_gib"] = round(int(ln.split()[1]) / 2**20, 1)
     except OSError:
         pass
-    info["loadavg_at_start"] = list(os.getloadavg())
-    vers = {k: str(v).replace("\x00", "").strip()
-            for k, v in femreg_fenicsx.compat.versions().items()}
+    info["nproc"] = os.cpu_count()
+    try:
+        info["nproc_affinity"] = len(os.sched_getaffinity(0))
+    except AttributeError:
+        pass
+    try:
+        info["loadavg_at_start"] = list(os.getloadavg())
+    except OSError:
+        pass
+    return info
+
+
+def git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def default_env(with_closest_points: bool = True) -> str:
+    """Result-file tag: stack, DOLFINx version, ``-igl`` with libigl closest points, ranks."""
+    stack = "wheel" if importlib.util.find_spec("dolfinx_solver") is not None else "debian"
+    name = f"{stack}-{femreg_fenicsx.compat.DOLFINX_VERSION}"
+    if with_closest_points and closest_point_backend() == "libigl":
+        name += "-igl"
+    return name + (f"-np{comm.size}" if comm.size > 1 else "")
+
+
+def machine_info() -> dict[str, object]:
+    vers = dict(femreg_fenicsx.compat.versions())
     vers["femreg_fenicsx"] = femreg_fenicsx.__version__
     try:
         import scipy  # noqa: PLC0415
@@ -43,13 +81,7 @@ def machine_info() -> dict[str, object]:
         vers["libigl"] = version("libigl")
     except Exception:  # noqa: BLE001  (not installed)
         vers["libigl"] = None
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, check=True,
-                                cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = None
-    return {"versions": vers, "machine": info, "ranks": comm.size,
+    return {"versions": vers, "machine": cpu_info(), "ranks": comm.size,
             "hostname": platform.node(), "python_executable": sys.executable,
-            "git_commit": commit, "closest_point_backend": closest_point_backend(),
+            "git_commit": git_commit(), "closest_point_backend": closest_point_backend(),
             "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}

@@ -31,12 +31,11 @@ Run::
 
 from __future__ import annotations
 
-import femreg_fenicsx  # noqa: I001  (first: the PyPI wheel must be initialised before petsc4py)
+import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must be initialised before petsc4py)
 
 import argparse
 import dataclasses
 import datetime
-import importlib.util
 import json
 import logging
 import os
@@ -51,7 +50,6 @@ import numpy as np
 
 from femreg_fenicsx import FemregError, ForwardProblem, mesh
 from femreg_fenicsx.experiments import PAPER_TABLE1, table1, table1_case
-from femreg_fenicsx.misfit import closest_point_backend
 from femreg_fenicsx.optimizer import EstimateOptions
 from femreg_fenicsx.report import markdown_table, write_json
 
@@ -70,15 +68,7 @@ def tmax(dt: float) -> float:
     return comm.allreduce(dt, op=MPI.MAX)
 
 
-from _machine import machine_info  # noqa: E402  (shared with the other benchmarks)
-
-
-def default_env() -> str:
-    stack = "wheel" if importlib.util.find_spec("dolfinx_solver") is not None else "debian"
-    name = f"{stack}-{femreg_fenicsx.compat.DOLFINX_VERSION}"
-    if closest_point_backend() == "libigl":
-        name += "-igl"
-    return name + (f"-np{comm.size}" if comm.size > 1 else "")
+from _machine import default_env, machine_info  # noqa: E402  (shared with the other benchmarks)
 
 
 def stamp() -> dict[str, object]:

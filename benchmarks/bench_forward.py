@@ -26,11 +26,9 @@ import femreg_fenicsx  # first: the PyPI wheel must be initialised before petsc4
 
 import argparse
 import datetime
-import importlib.util
 import os
 import platform
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -99,58 +97,13 @@ def timed(fn, *args, **kwargs):
 
 # --- machine --------------------------------------------------------------------------------
 
-def _cpuinfo() -> dict[str, object]:
-    info: dict[str, object] = {"cpu_model": platform.processor() or "unknown"}
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-        models = [ln.split(":", 1)[1].strip() for ln in text.splitlines()
-                  if ln.startswith("model name")]
-        if models:
-            info["cpu_model"] = models[0]
-        flags = [ln for ln in text.splitlines() if ln.startswith("flags")]
-        if flags:
-            fl = set(flags[0].split(":", 1)[1].split())
-            info["avx2"] = "avx2" in fl
-            info["avx512f"] = "avx512f" in fl
-    except OSError:
-        pass
-    try:
-        for ln in Path("/proc/meminfo").read_text().splitlines():
-            if ln.startswith("MemTotal"):
-                info["mem_total_gib"] = round(int(ln.split()[1]) / 2**20, 1)
-    except OSError:
-        pass
-    info["nproc"] = os.cpu_count()
-    try:
-        info["nproc_affinity"] = len(os.sched_getaffinity(0))
-    except AttributeError:
-        pass
-    try:
-        info["loadavg_at_start"] = list(os.getloadavg())
-    except OSError:
-        pass
-    return info
-
-
-def _git_commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True,
-                              cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
-def default_env() -> str:
-    stack = "wheel" if importlib.util.find_spec("dolfinx_solver") is not None else "debian"
-    name = f"{stack}-{femreg_fenicsx.compat.DOLFINX_VERSION}"
-    return name + (f"-np{comm.size}" if comm.size > 1 else "")
+from _machine import cpu_info, default_env, git_commit  # noqa: E402  (shared)
 
 
 def machine_info() -> dict[str, object]:
     import gmsh  # noqa: PLC0415
 
-    vers = {k: v.replace("\x00", "").strip() for k, v in femreg_fenicsx.compat.versions().items()}
+    vers = dict(femreg_fenicsx.compat.versions())
     if not getattr(gmsh, "isInitialized", lambda: False)():  # library version, not the API's
         gmsh.initialize()
         vers["gmsh"] = gmsh.option.getString("General.Version")
@@ -158,9 +111,9 @@ def machine_info() -> dict[str, object]:
     else:
         vers["gmsh"] = gmsh.option.getString("General.Version")
     vers["femreg_fenicsx"] = femreg_fenicsx.__version__
-    return {"versions": vers, "machine": _cpuinfo(), "ranks": comm.size,
+    return {"versions": vers, "machine": cpu_info(), "ranks": comm.size,
             "hostname": platform.node(), "python_executable": sys.executable,
-            "git_commit": _git_commit(),
+            "git_commit": git_commit(),
             "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
 
 
@@ -377,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.floating:
         fp_kwargs["floating"] = args.floating
     sizes = args.sizes or (QUICK_SIZES if args.quick else DEFAULT_SIZES)
-    env = args.env or default_env()
+    env = args.env or default_env(with_closest_points=False)
     stem = args.out / f"forward_{env}"
 
     res = {"benchmark": "forward_two_spheres", "env": env, **machine_info(),

@@ -35,10 +35,9 @@ Run::
 
 from __future__ import annotations
 
-import femreg_fenicsx  # noqa: I001  (first: the PyPI wheel must be initialised before petsc4py)
+import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must be initialised before petsc4py)
 
 import argparse
-import importlib.util
 import json
 import os
 import sys
@@ -84,16 +83,7 @@ def timed(fn, *args, **kwargs):
 
 # --- machine ----------------------------------------------------------------------------------
 
-from _machine import machine_info  # noqa: E402  (shared with the other benchmarks)
-
-
-def default_env() -> str:
-    stack = "wheel" if importlib.util.find_spec("dolfinx_solver") is not None else "debian"
-    name = f"{stack}-{femreg_fenicsx.compat.DOLFINX_VERSION}"
-    if closest_point_backend() == "libigl":
-        name += "-igl"
-    return name + (f"-np{comm.size}" if comm.size > 1 else "")
-
+from _machine import default_env, machine_info  # noqa: E402  (shared with the other benchmarks)
 
 # --- instrumentation: time spent in the closest-point misfit inside ReducedFunctional ---------
 

@@ -29,7 +29,8 @@ from scipy.spatial import cKDTree
 from femreg_fenicsx.exceptions import TargetError
 
 __all__ = ["DistanceMap", "TargetSurface", "check_targets", "closest_point_backend",
-           "closest_points", "point_triangle_closest", "residual_jacobian", "residuals",
+           "closest_points", "jet_denoise", "point_triangle_closest", "residual_jacobian",
+           "residuals",
            "sphere_target", "target_from_displacement"]
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,8 @@ class TargetSurface:
         closed: Require a closed surface (every edge in exactly two triangles). Only
             targets of open moving surfaces (e.g. a box face) may set False; an edge in
             more than two triangles is refused either way.
+        normals: Optional (n, 3) unit vertex normals (e.g. from :meth:`denoised`'s fits),
+            used by :meth:`smoothed` instead of normals estimated from the triangles.
     """
 
     name: str
@@ -66,6 +69,7 @@ class TargetSurface:
     triangles: np.ndarray
     source: str = "array"
     closed: bool = True
+    normals: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         V = np.ascontiguousarray(self.vertices, dtype=np.float64)
@@ -79,6 +83,12 @@ class TargetSurface:
             raise TargetError(f"{where}: triangles must be an (m >= 4, 3) array, got {F.shape}")
         if not np.all(np.isfinite(V)):
             raise TargetError(f"{where}: vertices contain NaN or inf")
+        if self.normals is not None:
+            N = np.ascontiguousarray(self.normals, dtype=np.float64)
+            if N.shape != V.shape or not np.all(np.isfinite(N)):
+                raise TargetError(f"{where}: normals must be a finite {V.shape} array, "
+                                  f"got {N.shape}")
+            object.__setattr__(self, "normals", N)
         if F.min() < 0 or F.max() >= len(V):
             raise TargetError(f"{where}: triangle indices outside [0, {len(V)})")
         e1 = V[F[:, 1]] - V[F[:, 0]]
@@ -121,9 +131,24 @@ class TargetSurface:
         """This surface refined onto its PN-triangle patches (see :func:`pn_refine`)."""
         if levels < 1:
             return self
-        V, F = pn_refine(self.vertices, self.triangles, levels)
+        V, F = pn_refine(self.vertices, self.triangles, levels, normals=self.normals)
         return TargetSurface(name=self.name, vertices=V, triangles=F, closed=self.closed,
                              source=f"{self.source}, PN-smoothed x{4**levels}")
+
+    def denoised(self, radius: float, passes: int = 2) -> TargetSurface:
+        """This surface with each vertex projected onto a local quadric fitted to its
+        neighbours within ``radius`` (see :func:`jet_denoise`), carrying the fits' normals
+        for a later :meth:`smoothed`; ``radius`` <= 0 returns it unchanged. Pick ``radius``
+        about 1.5× the estimation mesh's size: smaller leaves noise the moving vertices
+        cannot average, larger biases curved surfaces (a sphere of radius R moves out by
+        about 0.14 radius⁴/(8R³))."""
+        if radius <= 0:
+            return self
+        V, N = jet_denoise(self.vertices, self.triangles, radius, passes=passes,
+                           return_normals=True)
+        return TargetSurface(name=self.name, vertices=V, triangles=self.triangles,
+                             closed=self.closed, normals=N,
+                             source=f"{self.source}, denoised (radius {radius:g})")
 
     def write(self, path: Path | str) -> None:
         """Write with meshio (format from the file suffix)."""
@@ -145,15 +170,95 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.linalg.eigh(M)[1][:, :, -1]
 
 
-def pn_refine(V: np.ndarray, F: np.ndarray, levels: int = 2) -> tuple[np.ndarray, np.ndarray]:
+def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
+                return_normals: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Denoise a triangle surface by local quadric ("jet", as CGAL's ``jet_smooth_point_set``)
+    fitting: each vertex moves along its normal onto the height field
+    z = a + b·x + c·y + d·x² + e·xy + f·y², least-squares fitted in the vertex's tangent frame
+    to its mesh neighbours up to k = ceil(radius / mean edge) rings, weighted by
+    exp(-2 (ring · mean edge / radius)²).
+
+    Unlike Laplacian or Taubin smoothing it does not shrink curved surfaces: a quadric
+    reproduces a sphere up to O(radius⁴/R³). Neighbours and weights come from the mesh
+    topology, not from the noisy positions: distance-based weights favour the noisy points
+    below a curved surface (their tangential distance shrinks) and bias it inward by about
+    2σ²/R. Noise of standard deviation σ along the normal falls to about σ·√(6/n), n the
+    neighbours used; pick ``radius`` at least the estimation mesh's size, so that every target
+    vertex enters the fit near some moving vertex. ``passes`` > 1 refits in the frame of the
+    previous fit's normals and tangential positions. Returns the new vertices (and the
+    fitted unit normals, with ``return_normals``).
+    """
+    import scipy.sparse as sp  # noqa: PLC0415
+
+    if not radius > 0:
+        raise TargetError(f"jet_denoise: radius = {radius} must be > 0")
+    V = np.asarray(V, dtype=float)
+    F = np.asarray(F)
+    n = len(V)
+    edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    h = float(np.linalg.norm(V[edges[:, 0]] - V[edges[:, 1]], axis=1).mean())
+    rings = max(1, int(np.ceil(radius / h)))
+    adj = sp.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]],
+                                                    np.r_[edges[:, 1], edges[:, 0]])),
+                        shape=(n, n)).tocsr()
+    adj = (adj + sp.identity(n, format="csr")).astype(bool).astype(np.int8)
+    reach = sp.identity(n, format="csr", dtype=np.int8)
+    ring_of = sp.csr_matrix((n, n), dtype=np.float64)  # ring index + 1 of every neighbour
+    for k in range(1, rings + 1):
+        new = (reach @ adj).astype(bool).astype(np.int8)
+        ring_of = ring_of + (new - reach).astype(np.float64) * (k + 1)
+        reach = new
+    ring_of = (ring_of + sp.identity(n, format="csr")).tocsr()  # the vertex itself: ring 0
+    ring_of.sort_indices()
+    counts = np.diff(ring_of.indptr)
+    if counts.min() < 10:
+        raise TargetError(f"jet_denoise: radius = {radius:g} (mean edge {h:.3g}) gives only "
+                          f"{counts.min()} neighbours at some vertex (need >= 10 for a "
+                          "quadric fit): increase it")
+    width = counts.max()
+    idx = np.zeros((n, width), dtype=np.int64)
+    ring = np.zeros((n, width))
+    valid = np.arange(width)[None, :] < counts[:, None]
+    idx[valid] = ring_of.indices
+    ring[valid] = ring_of.data - 1.0
+    w = np.where(valid, np.exp(-2.0 * (ring * h / radius) ** 2), 0.0)
+    N = vertex_normals(V, F)
+    D = V[idx] - V[:, None, :]  # (n, width, 3): neighbours relative to the vertex
+    out = V
+    for _ in range(max(1, int(passes))):
+        helper = np.where(np.abs(N[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        t1 = np.cross(N, helper)
+        t1 /= np.linalg.norm(t1, axis=1)[:, None]
+        t2 = np.cross(N, t1)
+        s = 1.0 / radius  # scaled monomials keep the normal equations well conditioned
+        # Tangential positions from the previous pass: a noisy point on a curved surface is
+        # shifted tangentially in proportion to its height noise, and that correlation
+        # biases the fitted intercept by about -2σ²/R; smoothed positions remove it.
+        L = out[idx] - out[:, None, :]
+        x = s * np.einsum("nkj,nj->nk", L, t1)
+        y = s * np.einsum("nkj,nj->nk", L, t2)
+        z = np.einsum("nkj,nj->nk", D, N)
+        A = np.stack([np.ones_like(x), x, y, x**2, x * y, y**2], axis=-1)
+        AtA = np.einsum("nk,nki,nkj->nij", w, A, A)
+        Atz = np.einsum("nk,nki,nk->ni", w, A, z)
+        coef = np.linalg.solve(AtA, Atz[..., None])[..., 0]
+        out = V + coef[:, [0]] * N
+        N = N - s * (coef[:, [1]] * t1 + coef[:, [2]] * t2)
+        N /= np.linalg.norm(N, axis=1)[:, None]
+    return (out, N) if return_normals else out
+
+
+def pn_refine(V: np.ndarray, F: np.ndarray, levels: int = 2,
+              normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Refine a triangle surface onto its PN-triangle (curved point–normal, Vlachos et al.
     2001) cubic patches: each triangle becomes 4**levels, sampled on the patch.
 
     The patches interpolate the vertices and are continuous across edges, and approximate a
     smooth surface to O(h³) instead of the O(h²) of flat triangles: vertices of a moving
     surface that lie on the smooth organ surface are no longer biased by the target's facets.
+    ``normals``: unit vertex normals to use (default: :func:`vertex_normals`).
     """
-    N = vertex_normals(V, F)
+    N = vertex_normals(V, F) if normals is None else np.asarray(normals, dtype=float)
     P1, P2, P3 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     N1, N2, N3 = N[F[:, 0]], N[F[:, 1]], N[F[:, 2]]
 
@@ -188,9 +293,18 @@ def pn_refine(V: np.ndarray, F: np.ndarray, levels: int = 2) -> tuple[np.ndarray
 
 
 def _merge_duplicates(V: np.ndarray, F: np.ndarray, tol: float = 1e-10) -> tuple[np.ndarray, np.ndarray]:
+    """Merge vertices closer than ``tol`` × the surface's extent (e.g. STL's repeated
+    corners, or points two patches computed in a different order); returns (V, F)."""
+    import scipy.sparse as sp  # noqa: PLC0415
+    from scipy.sparse.csgraph import connected_components  # noqa: PLC0415
+    from scipy.spatial import cKDTree  # noqa: PLC0415
+
     scale = max(np.ptp(V, axis=0).max(), 1.0)
-    key = np.round(V / (tol * scale)).astype(np.int64)
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    pairs = cKDTree(V).query_pairs(r=tol * scale, output_type="ndarray")
+    n = len(V)
+    graph = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    _, first, inverse = np.unique(label, return_index=True, return_inverse=True)
     return V[first], inverse.reshape(-1)[F]
 
 

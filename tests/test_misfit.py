@@ -17,7 +17,9 @@ from conftest import match_points
 from femreg_fenicsx import ForwardProblem, TargetError
 from femreg_fenicsx.misfit import (DistanceMap, TargetSurface, check_targets,
                                    closest_point_backend, closest_points,
-                                   point_triangle_closest, residuals, sphere_target)
+                                   jet_denoise, point_triangle_closest, residuals,
+                                   sphere_target)
+from femreg_fenicsx.misfit import _merge_duplicates
 from femreg_fenicsx.reduced import ReducedFunctional
 
 CENTER = np.array([0.1, -0.2, 0.3])
@@ -475,3 +477,73 @@ def test_pn_smoothing_interpolates_and_removes_facet_bias():
     flipped = TargetSurface("s", target.vertices, target.triangles[:, [0, 2, 1]])
     np.testing.assert_allclose(np.sort(flipped.smoothed(1).vertices, axis=0),
                                np.sort(target.smoothed(1).vertices, axis=0), atol=1e-12)
+
+
+# --- denoising of targets (local quadric fits) -----------------------------------------------
+
+def _noisy_sphere(seed: int, sigma: float = 0.0375, radius: float = 3.0, subdivisions: int = 4):
+    """Icosphere vertices moved along their normals by N(0, sigma²) (and the clean ones)."""
+    t = sphere_target("s", radius, subdivisions=subdivisions)
+    n = t.vertices / radius
+    eps = np.random.default_rng(seed).normal(scale=sigma, size=(len(n), 1))
+    return t, t.vertices + eps * n
+
+
+def test_jet_denoise_keeps_a_clean_sphere():
+    """A quadric reproduces the sphere: vertices move by O(radius⁴/R³) only."""
+    t = sphere_target("s", 3.0, subdivisions=4)
+    V = jet_denoise(t.vertices, t.triangles, 0.5)
+    assert np.abs(np.linalg.norm(V, axis=1) - 3.0).max() < 2e-4
+
+
+def test_jet_denoise_reduces_noise_without_shrinking():
+    """Normal noise σ = 0.0375 on a sphere of radius 3 (2562 vertices, edge 0.23): the
+    spread of the radii falls by more than 2× and their mean stays where the noisy mean
+    is, to 2e-4. (Distance-based weights or noisy tangential positions put the mean
+    2σ²/R ≈ 9e-4 inside; Laplacian smoothing shrinks the sphere more still.)"""
+    for seed in range(3):
+        t, Vn = _noisy_sphere(seed)
+        r_noisy = np.linalg.norm(Vn, axis=1)
+        den = TargetSurface("s", Vn, t.triangles).denoised(0.5)
+        r = np.linalg.norm(den.vertices, axis=1)
+        assert r.std() < r_noisy.std() / 2
+        assert abs(r.mean() - r_noisy.mean()) < 2e-4, (seed, r.mean() - r_noisy.mean())
+        assert den.closed and np.array_equal(den.triangles, t.triangles)
+        assert "denoised" in den.source
+
+
+def test_jet_denoise_bad_radius():
+    t = sphere_target("s", 3.0, subdivisions=3)
+    assert TargetSurface("s", t.vertices, t.triangles).denoised(0.0).vertices is not None
+    with pytest.raises(TargetError, match="radius"):
+        jet_denoise(t.vertices, t.triangles, -1.0)
+    with pytest.raises(TargetError, match="neighbours"):
+        jet_denoise(t.vertices, t.triangles, 1e-3)  # one ring only: too few for a quadric
+
+
+def test_merge_duplicates_across_rounding_boundaries():
+    """Points 1e-16 apart that straddle any rounding grid are merged (a PN refinement of a
+    noisy target once came out open because shared edge points were split)."""
+    base = np.array([[0.1, 0.2, 0.3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    half = 0.5e-10  # half the default grid step at unit scale
+    for offset in (half, 3 * half, 0.0):
+        p = np.array([offset, 0.0, 0.0])
+        V = np.vstack([base, p - 1e-17, p + 1e-17, p + [0.0, 1e-6, 0.0]])
+        V2, F2 = _merge_duplicates(V, np.array([[4, 1, 2], [5, 2, 3], [6, 1, 3]]))
+        assert len(V2) == len(V) - 1, offset
+        assert F2[0, 0] == F2[1, 0] != F2[2, 0]
+
+
+def test_denoised_target_carries_fitted_normals():
+    """denoised() keeps the fits' unit normals (radial on a sphere: median error below 5°,
+    largest below 15°, for noise σ = 0.16 × the edge) and smoothed() uses them; normals of
+    the wrong shape are refused."""
+    t, Vn = _noisy_sphere(0)
+    den = TargetSurface("s", Vn, t.triangles).denoised(0.5)
+    radial = den.vertices / np.linalg.norm(den.vertices, axis=1)[:, None]
+    angle = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", den.normals, radial)),
+                                         0, 1)))
+    assert np.median(angle) < 5 and angle.max() < 15, (np.median(angle), angle.max())
+    assert den.smoothed(1).closed
+    with pytest.raises(TargetError, match="normals"):
+        TargetSurface("s", t.vertices, t.triangles, normals=np.ones((3, 3)))

@@ -147,7 +147,14 @@ def _options(args: argparse.Namespace) -> Any:
 
     return EstimateOptions(mode=args.mode, stopping=args.stopping,
                            max_iterations=args.max_iterations, two_trial=args.two_trial,
-                           block_iterations=args.block_iterations)
+                           block_iterations=args.block_iterations,
+                           force_basis=args.force_basis, force_degree=args.force_degree,
+                           noise_fraction=args.noise_fraction)
+
+
+def _check_denoise(args: argparse.Namespace) -> None:
+    if args.denoise_targets < 0:
+        raise FemregError(f"--denoise-targets = {args.denoise_targets}, expected a radius >= 0")
 
 
 def _pairs(items: list[str], what: str) -> dict[str, str]:
@@ -173,6 +180,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     # validate everything before anything is written
     scene = Scene.from_toml(args.scene)
     opts = _options(args)
+    _check_denoise(args)
     files = _pairs(args.target, "--target")
     true_E = {k: float(v) for k, v in _pairs(args.true_E, "--true-E").items()}
     if files and args.synthetic_inward is not None:
@@ -183,13 +191,13 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.resume and not (Path(args.output) / "state.npz").is_file():
         raise FemregError(f"--resume: no checkpoint {str(Path(args.output) / 'state.npz')!r}")
     comm = MPI.COMM_WORLD
-    targets = {name: TargetSurface.from_file(path, name).smoothed(args.smooth_targets)
-               for name, path in files.items()}
+    targets = {name: TargetSurface.from_file(path, name).denoised(args.denoise_targets)
+               .smoothed(args.smooth_targets) for name, path in files.items()}
     md = meshmod.for_scene(scene, comm)
     if args.synthetic_inward is not None:
         scene.with_E(true_E)  # validates the names
         targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward,
-                                    smooth=args.smooth_targets)
+                                    denoise=args.denoise_targets, smooth=args.smooth_targets)
     fp = ForwardProblem(scene, md, reuse=args.reuse)
     rf = ReducedFunctional(fp, targets)
     out = _prepare_outdir(args.output)
@@ -210,6 +218,9 @@ def cmd_table1(args: argparse.Namespace) -> int:
     from femreg_fenicsx.report import table1_markdown, table1_plot  # noqa: PLC0415
 
     opts = _options(args)
+    _check_denoise(args)
+    if args.noise < 0:
+        raise FemregError(f"--noise = {args.noise}, expected a standard deviation >= 0")
     if args.mesh_size <= 0:
         raise FemregError(f"--mesh-size = {args.mesh_size}, expected > 0")
     true_E = PAPER_TABLE1["true_E"] + ([1000] if args.with_1000 else [])
@@ -234,10 +245,14 @@ def cmd_table1(args: argparse.Namespace) -> int:
          f"mode {opts.mode}, stopping {opts.stopping}")
     rows = table1(comm, mesh_size=args.mesh_size, true_E=true_E, initial_E=init_E,
                   options=opts, target_mesh_size=args.target_mesh_size, noise=args.noise,
-                  reuse=args.reuse, smooth=smooth, outdir=out)
+                  reuse=args.reuse, smooth=smooth, denoise=args.denoise_targets,
+                  seed=args.seed, outdir=out)
     text = (f"# Table 1 (mesh size {args.mesh_size}, {rows[0]['dofs']} dofs"
             + (f", targets from mesh size {args.target_mesh_size}" if args.target_mesh_size else "")
-            + (f", noise {args.noise}" if args.noise else "") + ")\n\n"
+            + (f", noise {args.noise} (seed {args.seed})" if args.noise else "")
+            + (f", denoised (radius {args.denoise_targets})" if args.denoise_targets else "")
+            + (f", polynomial force basis of degree {opts.force_degree}"
+               if opts.force_basis == "polynomial" else "") + ")\n\n"
             + table1_markdown(rows, PAPER_TABLE1))
     if comm.rank == 0:
         (out / "table1.md").write_text(text)
@@ -256,6 +271,18 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reuse", default="krylov", choices=["refactor", "krylov"],
                    help="after an E change: CG preconditioned by the kept factorization of the "
                         "old E (default; refactorizes when that gets slow), or always refactorize")
+    p.add_argument("--force-basis", default="nodal", choices=["nodal", "polynomial"],
+                   help="force-node displacements free per node (the paper's nodal forces), or "
+                        "in the span of polynomials of degree --force-degree (smooth loads: "
+                        "use on noisy targets, where nodal forces fit the noise)")
+    p.add_argument("--force-degree", type=int, default=4, metavar="P",
+                   help="degree of the polynomial force basis (default 4)")
+    p.add_argument("--noise-fraction", type=float, default=0.1, metavar="K",
+                   help="stop once the remaining steps are below K times the uncertainty the "
+                        "residuals leave (default 0.1; 0: plain step tolerances only)")
+    p.add_argument("--denoise-targets", type=float, default=0.0, metavar="RADIUS",
+                   help="denoise targets by local quadric fits over this radius (a length; "
+                        "about 1.5x the mesh size) before any PN smoothing")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -304,7 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("-o", "--output", default="out/table1")
     t.add_argument("--mesh-size", type=float, default=0.5)
     t.add_argument("--target-mesh-size", type=float, help="targets from another (finer) mesh")
-    t.add_argument("--noise", type=float, default=0.0, help="Gaussian noise on target vertices")
+    t.add_argument("--noise", type=float, default=0.0,
+                   help="standard deviation of Gaussian noise on every target vertex (the "
+                        "goal's 1 %% of the outer radius: 0.0375)")
+    t.add_argument("--seed", type=int, default=0,
+                   help="noise seed of the first case (case k uses seed + k)")
     t.add_argument("--smooth-targets", type=int, default=None, metavar="LEVELS",
                    help="refine targets onto PN-triangle patches, removing their facet bias "
                         "(default 2 with --target-mesh-size, else 0)")

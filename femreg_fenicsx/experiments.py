@@ -52,16 +52,18 @@ def inward_radial(magnitude: float, center: Sequence[float] = (0.0, 0.0, 0.0)):
 
 def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, float],
                       inward: float | None = None, pressure: float | None = None,
-                      noise: float = 0.0, seed: int = 0,
+                      noise: float = 0.0, seed: int = 0, denoise: float = 0.0,
                       smooth: int = 0) -> dict[str, TargetSurface]:
     """Targets from a forward run with the true E: the deformed moving surfaces.
 
     The load is an inward radial displacement of ``inward`` on the force boundaries (the
     paper's 0.75, the default when neither is given), or a uniform ``pressure``. ``meshdata`` may be a finer mesh than the one
     used for estimation (no inverse crime). ``noise``: standard deviation of Gaussian noise
-    added to every target vertex (same on all ranks: seeded). ``smooth``: refine each target
-    onto its PN-triangle patches this many levels (removes the facet bias of targets from
-    another mesh, see :meth:`TargetSurface.smoothed`).
+    added to every target vertex, in all three directions (same on all ranks: seeded).
+    ``denoise``: radius of the local quadric fit that then denoises each target (see
+    :meth:`TargetSurface.denoised`; 0: none). ``smooth``: refine each target onto its
+    PN-triangle patches this many levels (removes the facet bias of targets from another
+    mesh, see :meth:`TargetSurface.smoothed`).
     """
     if inward is not None and pressure is not None:
         raise FemregError("synthetic_targets: give at most one of inward and pressure")
@@ -80,8 +82,8 @@ def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, 
         disp = fp.surface_displacement(u, name)
         if noise > 0:
             disp = disp + rng.normal(scale=noise, size=disp.shape)
-        targets[name] = target_from_displacement(name, nodes.coords, fp.surface_triangles(name),
-                                                 disp).smoothed(smooth)
+        target = target_from_displacement(name, nodes.coords, fp.surface_triangles(name), disp)
+        targets[name] = target.denoised(denoise).smoothed(smooth)
     u.destroy()
     fp.destroy()
     return targets
@@ -90,14 +92,14 @@ def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, 
 def table1_case(meshdata: MeshData, *, true_E: float, initial_E: float, mesh_size: float,
                 options: EstimateOptions | None = None, target_meshdata: MeshData | None = None,
                 noise: float = 0.0, outdir: Path | None = None, reuse: str = "krylov",
-                E_outer: float = 10.0, smooth: int = 0
+                E_outer: float = 10.0, smooth: int = 0, denoise: float = 0.0, seed: int = 0
                 ) -> tuple[dict[str, Any], EstimationResult, ReducedFunctional]:
     """One column of Table 1: recover the inner E from targets made with ``true_E``."""
     t0 = time.perf_counter()
     scene = two_spheres_scene(E_inner=initial_E, E_outer=E_outer, mesh_size=mesh_size)
     targets = synthetic_targets(scene, target_meshdata or meshdata,
                                 E_true={"inner": true_E}, inward=0.75, noise=noise,
-                                smooth=smooth)
+                                seed=seed, denoise=denoise, smooth=smooth)
     fp = ForwardProblem(scene, meshdata, reuse=reuse)
     rf = ReducedFunctional(fp, targets)
     res = estimate(rf, options, outdir=outdir)
@@ -114,8 +116,11 @@ def table1(comm: MPI.Comm, *, mesh_size: float = 0.5,
            initial_E: Sequence[float] = PAPER_TABLE1["initial_E"],
            options: EstimateOptions | None = None, target_mesh_size: float | None = None,
            noise: float = 0.0, reuse: str = "krylov", smooth: int = 0,
+           denoise: float = 0.0, seed: int = 0,
            outdir: Path | None = None) -> list[dict[str, Any]]:
-    """The paper's Table 1 on our solver. Writes ``table1.json`` as each case finishes."""
+    """The paper's Table 1 on our solver. Writes ``table1.json`` as each case finishes.
+
+    Case k's noise (if any) is drawn with seed ``seed + k``: independent realizations."""
     from femreg_fenicsx.report import write_json  # noqa: PLC0415
 
     if len(true_E) != len(initial_E):
@@ -123,12 +128,13 @@ def table1(comm: MPI.Comm, *, mesh_size: float = 0.5,
     md = two_spheres(comm, mesh_size=mesh_size)
     md_t = two_spheres(comm, mesh_size=target_mesh_size) if target_mesh_size else None
     rows: list[dict[str, Any]] = []
-    for Et, E0 in zip(true_E, initial_E):
+    for k, (Et, E0) in enumerate(zip(true_E, initial_E)):
         case_dir = None if outdir is None else Path(outdir) / f"case_E{Et:g}"
         rec, res, rf = table1_case(md, true_E=float(Et), initial_E=float(E0),
                                    mesh_size=mesh_size, options=options,
                                    target_meshdata=md_t, noise=noise, outdir=case_dir,
-                                   reuse=reuse, smooth=smooth)
+                                   reuse=reuse, smooth=smooth, denoise=denoise,
+                                   seed=seed + k)
         rows.append(rec)
         log.info("true E %g: recovered %.4f (%+.3f %%) in %d iterations, %.1f s", Et,
                  rec["recovered_E"], 100 * rec["rel_error"], rec["iterations"], rec["seconds"])
@@ -136,7 +142,8 @@ def table1(comm: MPI.Comm, *, mesh_size: float = 0.5,
         if outdir is not None:
             write_json(Path(outdir) / "table1.json",
                        {"mesh_size": mesh_size, "target_mesh_size": target_mesh_size,
-                        "noise": noise, "smooth_targets": smooth, "ranks": comm.size,
+                        "noise": noise, "seed": seed, "denoise_targets": denoise,
+                        "smooth_targets": smooth, "ranks": comm.size,
                         "options": dataclasses.asdict(options or EstimateOptions()),
                         "cases": rows, "paper": PAPER_TABLE1}, comm)
     return rows

@@ -13,12 +13,23 @@ the distance field (a Dirichlet condition), the problem is solved with the initi
 reaction forces K u at those nodes are the initial F. The optional two-trial scheme restarts
 from the recovered E with fresh initial forces.
 
+Force basis: ``"nodal"`` (default, the paper's) leaves every force-node displacement free;
+that is 3 N_force unknowns against one distance residual per moving vertex, so with noisy
+targets the forces fit the noise and E is not determined to first order (any change of E
+can be compensated by some force pattern). ``"polynomial"`` restricts the force-node
+displacement to polynomials of degree ``force_degree`` (default 4: 3·25 − 6 unknowns on a
+sphere) — smooth loads, which is what organs and the two spheres carry — and makes E
+identifiable from noisy data.
+
 Stopping: ``"paper"``: |∂Φ/∂E| < 1e-7 |E| and |∂Φ/∂F| < 1e-4 |F|. ``"scaled"`` (default),
 every criterion a predicted step relative to its own scale, so none loses meaning when Φ is
 insensitive to a parameter (large E): the Gauss–Newton step in ln E below ``lnE_step_tol``
 for every free subdomain; the displacement the force gradient would still move the force
 nodes by, RMS(S ∂Φ/∂F), below ``f_step_tol`` × the force-node displacement scale; and
 likewise for the rigid translations (with force variables ``"force"`` the paper's F rule).
+On noisy targets both step tolerances are floored at ``noise_fraction`` (10 %) of the
+uncertainty the residuals leave: σ̂/√(Gauss–Newton curvature) for ln E and σ̂ per free force
+component, σ̂ the RMS surface distance. Exact targets (σ̂ → 0) keep the plain tolerances.
 Either way a run also stops when no descent direction is found or after
 ``max_iterations``.
 
@@ -55,6 +66,7 @@ log = logging.getLogger(__name__)
 
 MODES = ("joint", "alternating")
 STOPPING = ("scaled", "paper")
+FORCE_BASES = ("nodal", "polynomial")
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -74,6 +86,9 @@ class EstimateOptions:
     maxcor: int = 20
     initial_forces: str = "dirichlet"
     force_variables: str = "displacement"
+    force_basis: str = "nodal"
+    force_degree: int = 4
+    noise_fraction: float = 0.1
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -83,8 +98,21 @@ class EstimateOptions:
         if self.force_variables not in ("displacement", "force"):
             raise SceneError(f"force_variables = {self.force_variables!r}, expected "
                              "'displacement' or 'force'")
+        if self.force_basis not in FORCE_BASES:
+            raise SceneError(f"force_basis = {self.force_basis!r}, expected one of {FORCE_BASES}")
+        if self.force_basis == "polynomial" and (self.mode != "joint"
+                                                 or self.force_variables != "displacement"):
+            raise SceneError("force_basis = 'polynomial' needs mode = 'joint' and "
+                             "force_variables = 'displacement' (it spans force-node "
+                             f"displacements), got mode = {self.mode!r}, force_variables = "
+                             f"{self.force_variables!r}")
+        if not isinstance(self.force_degree, int) or self.force_degree < 0:
+            raise SceneError(f"force_degree = {self.force_degree!r}, expected an integer >= 0")
         if self.initial_forces not in ("dirichlet", "zero"):
             raise SceneError(f"initial_forces = {self.initial_forces!r}, expected 'dirichlet' or 'zero'")
+        if not (isinstance(self.noise_fraction, int | float) and self.noise_fraction >= 0
+                and math.isfinite(self.noise_fraction)):
+            raise SceneError(f"noise_fraction = {self.noise_fraction!r}, expected a number >= 0")
         for name in ("block_iterations", "max_iterations", "maxcor"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -209,52 +237,78 @@ class _Variables:
     Scaled (joint mode): ln E, f / s_f (or w / s_w with f = S w, S the Dirichlet-to-Neumann
     map of the force nodes at the block's initial E: forces parametrized by the boundary
     displacement they produce, which makes the force block well conditioned), c / s_c.
-    The F block carries the rigid-body coefficients c too.
+    With a force basis B (orthonormal columns, displacement variables only) the force
+    variables are the coefficients θ / s_w of w = B θ. The F block carries the rigid-body
+    coefficients c too.
     """
 
     def __init__(self, rf: ReducedFunctional, block: str, scaled: bool, s_f: float,
-                 s_c: float, dtn: DirichletToNeumann | None = None) -> None:
+                 s_c: float, dtn: DirichletToNeumann | None = None,
+                 basis: np.ndarray | None = None) -> None:
         self.rf, self.block, self.scaled, self.dtn = rf, block, scaled, dtn
-        kind = np.array(["E"] * rf.n_E + ["F"] * rf.n_F + ["c"] * rf.n_c)
-        keep = np.isin(kind, ["E"] if block == "E" else (["F", "c"] if block == "F"
-                                                          else ["E", "F", "c"]))
-        self.idx = np.flatnonzero(keep)
-        k = kind[self.idx]
-        self.is_E, self.is_F = k == "E", k == "F"
-        self.scale = np.where(self.is_F, s_f, s_c)
+        self.basis = basis if dtn is not None else None
+        self.s_f, self.s_c = s_f, s_c
+        self.has_E = block in ("E", "EF") and rf.n_E > 0
+        self.has_F = block in ("F", "EF") and rf.n_F > 0
+        self.has_c = block in ("F", "EF") and rf.n_c > 0
+        n_f = (self.basis.shape[1] if self.basis is not None else rf.n_F) if self.has_F else 0
+        n_e = rf.n_E if self.has_E else 0
+        self.zE = slice(0, n_e)
+        self.zF = slice(n_e, n_e + n_f)
+        self.zc = slice(n_e + n_f, n_e + n_f + (rf.n_c if self.has_c else 0))
+        self.size = self.zc.stop
 
     def z_of(self, x: np.ndarray) -> np.ndarray:
-        z = x[self.idx].copy()
-        if self.dtn is not None and self.is_F.any():
-            z[self.is_F] = self.dtn.displacement_of(z[self.is_F])
-        if self.scaled:
-            z[self.is_E] = np.log(z[self.is_E])
-            z[~self.is_E] /= self.scale[~self.is_E]
+        rf, z = self.rf, np.zeros(self.size)
+        if self.has_E:
+            E = x[rf.E_slice]
+            z[self.zE] = np.log(E) if self.scaled else E
+        if self.has_F:
+            f = x[rf.F_slice]
+            w = self.dtn.displacement_of(f) if self.dtn is not None else f
+            if self.basis is not None:
+                w = self.basis.T @ w
+            z[self.zF] = w / self.s_f if self.scaled else w
+        if self.has_c:
+            c = x[rf.c_slice]
+            z[self.zc] = c / self.s_c if self.scaled else c
         return z
 
     def x_of(self, z: np.ndarray, x_base: np.ndarray) -> np.ndarray:
-        x = x_base.copy()
-        v = np.asarray(z, dtype=float).copy()
-        if self.scaled:
-            v[self.is_E] = np.exp(v[self.is_E])
-            v[~self.is_E] *= self.scale[~self.is_E]
-        if self.dtn is not None and self.is_F.any():
-            v[self.is_F] = self.dtn.apply(v[self.is_F])
-        x[self.idx] = v
+        rf, x = self.rf, x_base.copy()
+        z = np.asarray(z, dtype=float)
+        if self.has_E:
+            x[rf.E_slice] = np.exp(z[self.zE]) if self.scaled else z[self.zE]
+        if self.has_F:
+            w = z[self.zF] * self.s_f if self.scaled else z[self.zF].copy()
+            if self.basis is not None:
+                w = self.basis @ w
+            x[rf.F_slice] = self.dtn.apply(w) if self.dtn is not None else w
+        if self.has_c:
+            x[rf.c_slice] = z[self.zc] * self.s_c if self.scaled else z[self.zc]
         return x
 
     def grad_z(self, x: np.ndarray, gx: np.ndarray) -> np.ndarray:
-        g = gx[self.idx].copy()
-        if self.dtn is not None and self.is_F.any():
-            g[self.is_F] = self.dtn.apply(g[self.is_F])  # S is symmetric
-        if self.scaled:
-            g[self.is_E] *= x[self.idx][self.is_E]
-            g[~self.is_E] *= self.scale[~self.is_E]
+        rf, g = self.rf, np.zeros(self.size)
+        if self.has_E:
+            gE = gx[rf.E_slice]
+            g[self.zE] = gE * x[rf.E_slice] if self.scaled else gE
+        if self.has_F:
+            gF = gx[rf.F_slice]
+            if self.dtn is not None:
+                gF = self.dtn.apply(gF)  # S is symmetric
+            if self.basis is not None:
+                gF = self.basis.T @ gF
+            g[self.zF] = gF * self.s_f if self.scaled else gF
+        if self.has_c:
+            gc = gx[rf.c_slice]
+            g[self.zc] = gc * self.s_c if self.scaled else gc
         return g
 
     def bounds(self, E_min: float) -> list[tuple[float | None, float | None]]:
         lo = math.log(E_min) if self.scaled else E_min
-        return [(lo, None) if e else (None, None) for e in self.is_E]
+        return [(lo, None)] * (self.zE.stop - self.zE.start) + \
+            [(None, None)] * (self.size - self.zE.stop)
 
 
 # --- the driver -------------------------------------------------------------------------------
@@ -335,13 +389,23 @@ def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:
 
 
 def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
-               dtn: DirichletToNeumann | None, s_f: float, s_len: float) -> bool:
+               dtn: DirichletToNeumann | None, s_f: float, s_len: float,
+               basis: np.ndarray | None = None) -> bool:
     """The stopping rule (see the module docstring)."""
     gE, gF = g[rf.E_slice], g[rf.F_slice]
     f = x[rf.F_slice]
     if opts.stopping == "scaled" and dtn is not None:
         # displacement-parametrized forces: the step they would still move their nodes by
-        f_ok = rf.n_F == 0 or np.sqrt(np.mean(dtn.apply(gF) ** 2)) < opts.f_step_tol * s_f
+        gw = dtn.apply(gF) if rf.n_F else gF
+        if basis is not None and rf.n_F:
+            gw = basis @ (basis.T @ gw)
+        # noise floor: the RMS residual σ̂ over the moving vertices sets how well a node
+        # displacement is determined (σ̂ per free component, spread over the nodes by a basis)
+        n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
+        sigma = math.sqrt(2.0 * rf(x) / max(n_v, 1))
+        n_free = basis.shape[1] if basis is not None else rf.n_F
+        f_floor = opts.noise_fraction * sigma * math.sqrt(n_free / max(rf.n_F, 1))
+        f_ok = rf.n_F == 0 or np.sqrt(np.mean(gw**2)) < max(opts.f_step_tol * s_f, f_floor)
     else:
         f_ok = rf.n_F == 0 or np.linalg.norm(gF) < opts.f_gradient_tol * np.linalg.norm(f)
     if opts.stopping == "scaled" and rf.n_c:  # translations: Hessian ≈ N_vertices / 3
@@ -351,7 +415,13 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
         return bool(f_ok)
     if opts.stopping == "paper":
         return bool(np.linalg.norm(gE) < opts.e_gradient_tol * np.linalg.norm(x[rf.E_slice]))
-    return bool(np.all(rf.lnE_gauss_newton_steps(x) < opts.lnE_step_tol))
+    steps, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
+    # noise floor: σ̂/√curvature is (a lower bound of) the standard deviation of ln E that the
+    # residuals leave; a step far below it changes nothing that the data can tell
+    n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
+    sigma = math.sqrt(2.0 * rf(x) / max(n_v, 1))
+    floor = opts.noise_fraction * sigma / np.sqrt(np.maximum(curv, 1e-300))
+    return bool(np.all(steps < np.maximum(opts.lnE_step_tol, floor)))
 
 
 def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, trial: int,
@@ -371,6 +441,11 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         dtn = rf.fp.dirichlet_to_neumann()
         w = dtn.displacement_of(f)
         s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_len
+    basis = None
+    if dtn is not None and opts.force_basis == "polynomial":
+        basis = rf.polynomial_force_basis(opts.force_degree)
+        x = x.copy()  # start from the initial forces' part in the basis
+        x[rf.F_slice] = dtn.apply(basis @ (basis.T @ w))
     else:
         s_f = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
     # a translation moves all N surface vertices: scale it so its curvature (≈ N/3 per unit)
@@ -405,7 +480,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             on_iteration(r)
 
     def run_block(block: str, x_base: np.ndarray, maxiter: int) -> tuple[np.ndarray, int, str]:
-        var = _Variables(rf, block, scaled, s_f, s_c, dtn)
+        var = _Variables(rf, block, scaled, s_f, s_c, dtn, basis)
         state = {"x": x_base.copy(), "n": 0}
 
         def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
@@ -417,7 +492,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             xk = var.x_of(zk, x_base)
             state["x"], state["n"] = xk, state["n"] + 1
             record(xk, block)
-            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len):
+            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len, basis):
                 raise _Stop("converged")
             if counter["it"] >= opts.max_iterations:
                 raise _Stop("max_iterations")
@@ -443,7 +518,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         nonlocal x
         if not (rec.records and rec.records[-1]["trial"] == trial + 1):
             record(x, "initial", advance=False)  # the starting point of a trial
-        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len):
+        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len, basis):
             return x, "converged"
         stalls = 0
         while True:

@@ -49,12 +49,41 @@ from femreg_fenicsx.misfit import (
     residuals,
 )
 
-__all__ = ["Evaluation", "RIGID_CONTROLS", "ReducedFunctional"]
+__all__ = ["Evaluation", "RIGID_CONTROLS", "ReducedFunctional", "polynomial_basis"]
 
 #: rigid-body coefficients that become controls on floating scenes
 RIGID_CONTROLS = {"none": 0, "translations": 3, "all": 6}
 
 log = logging.getLogger(__name__)
+
+
+def polynomial_basis(coords: np.ndarray, degree: int) -> np.ndarray:
+    """Orthonormal basis (3N, m) of the nodal vector fields on N points whose every
+    component is a polynomial of total degree <= ``degree`` in the coordinates.
+
+    Force-node layout (three components per node, node-major). The monomials are taken in
+    centred coordinates scaled to unit radius and orthonormalized by an SVD; directions that
+    vanish on the points (e.g. x² + y² + z² − 1 on a sphere) are dropped, so m <= 3
+    C(degree + 3, 3). Degree 1 already holds every affine field (translations, rotations,
+    uniform stretch); the same inputs give the same basis on every rank.
+    """
+    if not isinstance(degree, int) or degree < 0:
+        raise SceneError(f"polynomial_basis: degree = {degree!r}, expected an integer >= 0")
+    X = np.asarray(coords, dtype=float)
+    n = len(X)
+    if n == 0:
+        return np.zeros((0, 0))
+    X = X - X.mean(axis=0)
+    X = X / max(float(np.sqrt((X**2).sum(axis=1)).max()), 1e-300)
+    exps = [(a, b, c) for t in range(degree + 1) for a in range(t + 1)
+            for b in range(t + 1 - a) for c in [t - a - b]]
+    P = np.stack([X[:, 0]**a * X[:, 1]**b * X[:, 2]**c for a, b, c in exps], axis=1)
+    U, sv, _ = np.linalg.svd(P, full_matrices=False)
+    Q = U[:, sv > 1e-10 * sv[0]]
+    B = np.zeros((n, 3, Q.shape[1], 3))
+    for comp in range(3):
+        B[:, comp, :, comp] = Q
+    return B.reshape(3 * n, 3 * Q.shape[1])
 
 
 @dataclasses.dataclass
@@ -197,6 +226,16 @@ class ReducedFunctional:
         Q, _ = np.linalg.qr(R.reshape(3 * n, 6))
         return Q
 
+    def polynomial_force_basis(self, degree: int) -> np.ndarray:
+        """:func:`polynomial_basis` on the force nodes, without the rigid-body motions on
+        floating scenes (they produce no force: the rigid controls c carry them)."""
+        B = polynomial_basis(self.fp.forces.coords, degree)
+        if self._Qf is None or self._Qf.size == 0 or B.size == 0:
+            return B
+        B = B - self._Qf @ (self._Qf.T @ B)
+        U, sv, _ = np.linalg.svd(B, full_matrices=False)
+        return U[:, sv > 1e-8]
+
     def project_forces(self, f: np.ndarray) -> np.ndarray:
         """The equilibrated part P_f f of nodal forces (identity for non-floating scenes)."""
         f = np.asarray(f, dtype=float)
@@ -272,18 +311,21 @@ class ReducedFunctional:
         self._last_grad = (x.copy(), grad)
         return grad.copy()
 
-    def lnE_gauss_newton_steps(self, x: np.ndarray) -> np.ndarray:
+    def lnE_gauss_newton_steps(self, x: np.ndarray, *, with_curvature: bool = False
+                               ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """Gauss–Newton estimate of the step in ln E_j (F held fixed), per free subdomain.
 
         |E_j ∂Φ/∂E_j| / Σ_v |(∂d/∂p) ∂u_v/∂ln E_j|², with ∂u/∂ln E_j = −E_j K⁺ K_j u (one
         re-solve per free subdomain). A scale-aware measure of how far E still is from
-        stationarity: 1e-4 means E would change by about 0.01 %. Collective.
+        stationarity: 1e-4 means E would change by about 0.01 %. ``with_curvature`` also
+        returns the Gauss–Newton curvatures Σ_v |(∂d/∂p) ∂u_v/∂ln E_j|². Collective.
         """
         ev = self.evaluate(x)
         grad = self.gradient(x)
         fp = self.fp
         E, _ = self.split(x)
         steps = np.zeros(self.n_E)
+        curv = np.zeros(self.n_E)
         jac = {name: residual_jacobian(
             nodes.local_coords() + ev.u.getArray(readonly=True).reshape(-1, 3)[nodes.blocks],
             self.targets[name]) for name, nodes in fp.surfaces.items()}
@@ -299,9 +341,10 @@ class ReducedFunctional:
                 h_local += float(np.sum(r * r))
             du.destroy()
             h = fp.comm.allreduce(h_local, op=MPI.SUM)
+            curv[k] = h
             steps[k] = abs(E[j] * grad[k]) / h if h > 0 else np.inf
         y.destroy()
-        return steps
+        return (steps, curv) if with_curvature else steps
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """(Φ, ∇Φ) with one forward and one adjoint solve. Collective."""

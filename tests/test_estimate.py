@@ -28,8 +28,8 @@ from femreg_fenicsx import mesh as meshmod
 from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.experiments import PAPER_TABLE1, synthetic_targets, table1, table1_case
 from femreg_fenicsx.forward import ForwardProblem
-from femreg_fenicsx.optimizer import EstimateOptions, estimate
-from femreg_fenicsx.reduced import ReducedFunctional
+from femreg_fenicsx.optimizer import EstimateOptions, _Variables, estimate
+from femreg_fenicsx.reduced import ReducedFunctional, polynomial_basis
 from femreg_fenicsx.report import table1_markdown, table1_plot
 
 H = 0.8  # two-sphere mesh size of this file (2139 dofs with Debian's gmsh 4.8)
@@ -323,11 +323,16 @@ def test_two_trial_records_two_trials(md):
     ({"E_min_ratio": "small"}, "E_min_ratio"),
     ({"initial_forces": "pressure"}, "initial_forces"),
     ({"force_variables": "strain"}, "force_variables"),
+    ({"force_basis": "spline"}, "force_basis"),
+    ({"noise_fraction": -0.5}, "noise_fraction"),
+    ({"force_degree": -1}, "force_degree"),
+    ({"force_basis": "polynomial", "mode": "alternating"}, "force_basis"),
+    ({"force_basis": "polynomial", "force_variables": "force"}, "force_basis"),
 ])
 def test_bad_options_raise_scene_error(kwargs, name):
     with pytest.raises(SceneError, match=name) as info:
         EstimateOptions(**kwargs)
-    assert repr(next(iter(kwargs.values())))[:4] in str(info.value)
+    assert any(repr(v)[:4] in str(info.value) for v in kwargs.values())
 
 
 def test_zero_initial_forces_pressure_targets(md):
@@ -475,6 +480,40 @@ def test_cli_estimate_errors_write_nothing(sphere_msh, shared_tmp, capsys, extra
         assert "femreg: error:" in printed and message in printed, printed
 
 
+def test_cli_table1_noisy_targets_options(shared_tmp, capsys):
+    """femreg table1 with noise, denoising and the polynomial force basis: the settings are
+    recorded in table1.json and named in the markdown's title."""
+    out = shared_tmp / "t1_noise"
+    assert cli.main(["table1", "-o", str(out), "--mesh-size", str(H), "--cases", "100",
+                     "--noise", "0.0375", "--seed", "7", "--denoise-targets", "1.2",
+                     "--force-basis", "polynomial", "--force-degree", "3",
+                     "--max-iterations", "3"]) == 0
+    MPI.COMM_WORLD.Barrier()
+    data = json.loads((out / "table1.json").read_text())
+    assert data["noise"] == 0.0375 and data["seed"] == 7 and data["denoise_targets"] == 1.2
+    assert data["options"]["force_basis"] == "polynomial"
+    assert data["options"]["force_degree"] == 3
+    assert data["cases"][0]["iterations"] <= 3
+    text = (out / "table1.md").read_text()
+    assert "noise 0.0375 (seed 7)" in text and "denoised (radius 1.2)" in text
+    assert "polynomial force basis of degree 3" in text
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--denoise-targets", "-1"], "--denoise-targets = -1"),
+    (["--noise", "-0.1"], "--noise = -0.1"),
+    (["--force-degree", "-2"], "force_degree"),
+    (["--force-basis", "polynomial", "--mode", "alternating"], "force_basis"),
+])
+def test_cli_table1_bad_noise_options_write_nothing(shared_tmp, capsys, extra, message):
+    out = shared_tmp / "never_noise"
+    assert cli.main(["table1", "-o", str(out), "--mesh-size", str(H), *extra]) == 2
+    assert not _bcast_exists(out)
+    if MPI.COMM_WORLD.rank == 0:
+        printed = capsys.readouterr().out
+        assert "femreg: error:" in printed and message in printed, printed
+
+
 def test_cli_bad_scene_and_mesh_size_write_nothing(shared_tmp, capsys):
     out = shared_tmp / "never"
     assert cli.main(["estimate", str(shared_tmp / "missing.toml"), "-o", str(out),
@@ -486,3 +525,67 @@ def test_cli_bad_scene_and_mesh_size_write_nothing(shared_tmp, capsys):
         printed = capsys.readouterr().out
         assert "missing.toml" in printed and "--mesh-size = -1" in printed
         assert "block_iterations" in printed
+
+
+# --- smooth force basis, noisy targets -----------------------------------------------------------
+
+def test_polynomial_basis_orthonormal_with_affine_fields():
+    """Orthonormal columns; every affine field (translation, rotation, uniform stretch: the
+    true force-node displacement of Table 1) lies in the span; on a sphere the monomials
+    that vanish there (x²+y²+z²−1, …) are dropped: 3·25 columns at degree 4."""
+    rng = np.random.default_rng(3)
+    d = rng.standard_normal((400, 3))
+    X = 3.75 * d / np.linalg.norm(d, axis=1)[:, None]
+    B = polynomial_basis(X, 4)
+    assert B.shape == (1200, 75)
+    np.testing.assert_allclose(B.T @ B, np.eye(75), atol=1e-10)
+    A, b = rng.standard_normal((3, 3)), rng.standard_normal(3)
+    w = (X @ A.T + b).ravel()  # node-major, three components per node
+    assert np.linalg.norm(w - B @ (B.T @ w)) < 1e-10 * np.linalg.norm(w)
+    w_rough = rng.standard_normal(1200)  # nodal noise is mostly outside the span
+    assert np.linalg.norm(B.T @ w_rough) < 0.5 * np.linalg.norm(w_rough)
+    assert polynomial_basis(X, 0).shape == (1200, 3)
+    cube = rng.uniform(-1, 1, (400, 3))
+    assert polynomial_basis(cube, 2).shape == (1200, 30)  # no dependency off a quadric
+    with pytest.raises(SceneError, match="degree"):
+        polynomial_basis(X, -1)
+
+
+def test_force_basis_variables_gradient(md):
+    """The optimizer's variables z = [ln E, θ/s, c/s] with forces f = S B θ: the gradient it
+    hands L-BFGS-B is the derivative of Φ(x(z)) (central differences, 1e-5 relative)."""
+    rf = _make_rf(md, true_E=100.0, initial_E=150.0)
+    x = rf.initial_controls()
+    dtn = rf.fp.dirichlet_to_neumann()
+    B = rf.polynomial_force_basis(3)
+    assert B.shape == (rf.n_F, 3 * 16 - 6)  # 16 harmonics of degree <= 3; no rigid motions
+    var = _Variables(rf, "EF", True, 0.3, 0.05, dtn, B)
+    assert var.size == rf.n_E + B.shape[1] + rf.n_c
+    z = var.z_of(x) + 1e-3 * np.random.default_rng(0).standard_normal(var.size)
+    xz = var.x_of(z, x)
+    g = var.grad_z(xz, rf.gradient(xz))
+    dz = np.random.default_rng(1).standard_normal(var.size)
+    eps = 1e-4
+    fd = (rf(var.x_of(z + eps * dz, x)) - rf(var.x_of(z - eps * dz, x))) / (2 * eps)
+    assert fd == pytest.approx(float(g @ dz), rel=1e-5)
+    # z -> x -> z is the identity (forces stay in the basis; z_of needs the DtN's E)
+    rf.fp.set_E(dtn.E0)
+    np.testing.assert_allclose(var.z_of(xz), z, rtol=1e-8, atol=1e-10)
+    dtn.destroy()
+    rf.fp.destroy()
+
+
+def test_noisy_targets_recovered_with_polynomial_forces(md):
+    """Gaussian noise of 1 % of the outer radius on every target vertex, same mesh: with a
+    polynomial force basis of degree 4, true E = 100 comes out within 5 % and the run
+    converges. (Nodal forces have more unknowns than the misfit has residuals, so noise
+    leaves E undetermined to first order: +3 … +41 % in the benchmarks.)"""
+    scene = meshmod.two_spheres_scene(E_inner=200.0, mesh_size=H)
+    targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75,
+                                noise=0.0375, seed=1)
+    rf = ReducedFunctional(ForwardProblem(scene, md), targets)
+    res = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=4))
+    assert res.reason == "converged", res.reason
+    assert abs(res.E["inner"] / 100.0 - 1) < 0.05, res.E
+    assert res.iterations < 150
+    rf.fp.destroy()

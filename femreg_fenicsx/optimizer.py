@@ -441,13 +441,13 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         dtn = rf.fp.dirichlet_to_neumann()
         w = dtn.displacement_of(f)
         s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_len
+    else:
+        s_f = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
     basis = None
     if dtn is not None and opts.force_basis == "polynomial":
         basis = rf.polynomial_force_basis(opts.force_degree)
         x = x.copy()  # start from the initial forces' part in the basis
         x[rf.F_slice] = dtn.apply(basis @ (basis.T @ w))
-    else:
-        s_f = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
     # a translation moves all N surface vertices: scale it so its curvature (≈ N/3 per unit)
     # matches that of one force-node displacement component
     n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())

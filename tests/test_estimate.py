@@ -167,6 +167,27 @@ def test_serial_equals_parallel(sphere_msh, md):
     assert res_par.phi == pytest.approx(serial["phi"], rel=1e-5, abs=1e-12)
 
 
+@pytest.mark.mpi
+def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
+    """Noisy targets (seeded: the same noise on every rank), denoised, polynomial force
+    basis: the recovered E on COMM_WORLD equals a serial run on the same .msh to 1e-8."""
+    comm = MPI.COMM_WORLD
+    if comm.size == 1:
+        pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
+    opts = EstimateOptions(force_basis="polynomial", force_degree=3)
+
+    def run(meshdata):
+        rec, _, rf = table1_case(meshdata, true_E=100.0, initial_E=200.0, mesh_size=H,
+                                 options=opts, noise=0.0375, seed=3, denoise=1.2)
+        rf.fp.destroy()
+        return {"E": rec["recovered_E"], "iterations": rec["iterations"], "dofs": rec["dofs"]}
+
+    par = run(md)
+    ser = _serial_on_rank0(lambda: run(meshmod.load(sphere_msh(H), MPI.COMM_SELF)))
+    assert par["dofs"] == ser["dofs"] and par["iterations"] == ser["iterations"]
+    assert abs(par["E"] - ser["E"]) <= 1e-8 * abs(ser["E"]), (par, ser)
+
+
 # --- history, checkpoint, resume -----------------------------------------------------------------
 
 def test_history_checkpoint_and_resume(md, shared_tmp):

@@ -14,6 +14,7 @@ from __future__ import annotations
 from mpi4py import MPI
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
@@ -204,7 +205,9 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     _say(f"{scene.name}: {fp.dofs} dofs, {rf.n_E} moduli and {rf.n_F} force components to "
          f"estimate on {comm.size} rank(s); {fp.treatment}")
     res = estimate(rf, opts, outdir=out, resume=args.resume)
-    write_estimation(out, res, rf)
+    write_estimation(out, res, rf, extra={
+        "options": dataclasses.asdict(opts),
+        "targets": {name: t.source for name, t in targets.items()}})
     _say(f"{res.reason} after {res.iterations} iterations: Φ = {res.phi:.4e}, RMS surface "
          f"distance {res.rms_error:.4e}")
     for name, e in res.E.items():

@@ -473,6 +473,8 @@ def test_cli_estimate_outputs_and_resume(sphere_msh, shared_tmp, capsys):
     assert res["E"]["outer"] == 10.0
     assert abs(res["E"]["inner"] - 150.0) / 150.0 < 0.01, res["E"]
     assert res["E_ratio"]["inner"] == pytest.approx(res["E"]["inner"] / 10.0)
+    assert res["options"]["force_basis"] == "nodal" and res["options"]["max_iterations"] == 300
+    assert set(res["targets"]) == {"inner_surface", "outer_surface"}
     assert res["history"][:5] == r4["history"]
     assert [h["iteration"] for h in res["history"]] == list(range(res["iterations"] + 1))
     assert _read_jsonl(out / "history.jsonl") == res["history"]

@@ -5,7 +5,8 @@ against the accuracy the noise allows at all.
 For each noise seed, the nine Table 1 cases are run (case k draws its noise with seed
 ``seed + k``) with the settings the goal needs: a polynomial force basis (nodal forces
 leave E undetermined under noise: more force unknowns than distance residuals), targets
-denoised by local quadric fits over ``--denoise`` and PN-smoothed. Goal: every case within
+denoised by local quadric fits over ``--denoise`` and PN-smoothed, and stopping floored at
+10 % of the residuals' uncertainty (``noise_fraction=0.1``). Goal: every case within
 5 % at σ = 1 % of the outer radius (0.0375).
 
 The bound: the linearized (Cramér–Rao) standard deviation of ln E at the true E for the same
@@ -203,7 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     seeds = args.seeds or ([0] if args.quick else [0, 100])
     true_E = [50.0, 450.0] if args.quick else [float(v) for v in PAPER_TABLE1["true_E"]]
     init_E = [100.0, 500.0] if args.quick else [float(v) for v in PAPER_TABLE1["initial_E"]]
-    opts = EstimateOptions(force_basis=args.force_basis, force_degree=args.force_degree)
+    opts = EstimateOptions(force_basis=args.force_basis, force_degree=args.force_degree,
+                           noise_fraction=0.1)
     env = args.env or default_env()
     stem = args.out / f"noise_{env}"
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s")
@@ -217,10 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     for d in args.from_dirs:  # runs made with femreg table1 and the same settings
         data = json.loads((d / "table1.json").read_text())
         got = (data["mesh_size"], data["target_mesh_size"], data["noise"],
-               data.get("denoise_targets"), data["options"]["force_basis"])
-        want = (h, h_t, args.noise, denoise, args.force_basis)
-        if not np.allclose([float(g) for g in got[:4]], [float(w) for w in want[:4]]) \
-                or got[4] != want[4]:
+               data.get("denoise_targets"), data["options"].get("noise_fraction"),
+               data["options"]["force_basis"])
+        want = (h, h_t, args.noise, denoise, opts.noise_fraction, args.force_basis)
+        if None in got or not np.allclose([float(g) for g in got[:5]],
+                                          [float(w) for w in want[:5]]) or got[5] != want[5]:
             raise SystemExit(f"{d}/table1.json has settings {got}, expected {want}")
         res["runs"][str(data["seed"])] = {"source": str(d), "cases": data["cases"]}
     for seed in seeds:

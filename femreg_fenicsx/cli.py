@@ -150,7 +150,13 @@ def _options(args: argparse.Namespace) -> Any:
                            max_iterations=args.max_iterations, two_trial=args.two_trial,
                            block_iterations=args.block_iterations,
                            force_basis=args.force_basis, force_degree=args.force_degree,
-                           noise_fraction=args.noise_fraction)
+                           noise_fraction=_noise_fraction(args))
+
+
+def _noise_fraction(args: argparse.Namespace) -> float:
+    if args.noise_fraction is not None:
+        return args.noise_fraction
+    return 0.1 if getattr(args, "noise", 0.0) > 0 else 0.0  # table1 --noise: on
 
 
 def _check_denoise(args: argparse.Namespace) -> None:
@@ -280,9 +286,10 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                         "use on noisy targets, where nodal forces fit the noise)")
     p.add_argument("--force-degree", type=int, default=4, metavar="P",
                    help="degree of the polynomial force basis (default 4)")
-    p.add_argument("--noise-fraction", type=float, default=0.1, metavar="K",
-                   help="stop once the remaining steps are below K times the uncertainty the "
-                        "residuals leave (default 0.1; 0: plain step tolerances only)")
+    p.add_argument("--noise-fraction", type=float, default=None, metavar="K",
+                   help="for noisy targets: stop once the remaining steps are below K times "
+                        "the uncertainty the residuals leave (e.g. 0.1; default 0, and 0.1 for "
+                        "table1 --noise)")
     p.add_argument("--denoise-targets", type=float, default=0.0, metavar="RADIUS",
                    help="denoise targets by local quadric fits over this radius (a length; "
                         "about 1.5x the mesh size) before any PN smoothing")

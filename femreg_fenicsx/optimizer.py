@@ -27,9 +27,11 @@ insensitive to a parameter (large E): the Gauss–Newton step in ln E below ``ln
 for every free subdomain; the displacement the force gradient would still move the force
 nodes by, RMS(S ∂Φ/∂F), below ``f_step_tol`` × the force-node displacement scale; and
 likewise for the rigid translations (with force variables ``"force"`` the paper's F rule).
-On noisy targets both step tolerances are floored at ``noise_fraction`` (10 %) of the
-uncertainty the residuals leave: σ̂/√(Gauss–Newton curvature) for ln E and σ̂ per free force
-component, σ̂ the RMS surface distance. Exact targets (σ̂ → 0) keep the plain tolerances.
+For noisy targets, ``noise_fraction`` (e.g. 0.1; default 0: off) floors both step
+tolerances at that fraction of the uncertainty the residuals leave: σ̂/√(Gauss–Newton
+curvature) for ln E and σ̂ per free force component, σ̂ the current RMS surface distance.
+Off by default because σ̂ is the current misfit, not a noise level: on exact targets it can
+stop a slow valley early (−0.24 % instead of < 0.1 % on a coarse Table 1 case).
 Either way a run also stops when no descent direction is found or after
 ``max_iterations``.
 
@@ -88,7 +90,7 @@ class EstimateOptions:
     force_variables: str = "displacement"
     force_basis: str = "nodal"
     force_degree: int = 4
-    noise_fraction: float = 0.1
+    noise_fraction: float = 0.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:

@@ -516,6 +516,7 @@ def test_cli_table1_noisy_targets_options(shared_tmp, capsys):
     assert data["noise"] == 0.0375 and data["seed"] == 7 and data["denoise_targets"] == 1.2
     assert data["options"]["force_basis"] == "polynomial"
     assert data["options"]["force_degree"] == 3
+    assert data["options"]["noise_fraction"] == 0.1  # on by default with --noise
     assert data["cases"][0]["iterations"] <= 3
     text = (out / "table1.md").read_text()
     assert "noise 0.0375 (seed 7)" in text and "denoised (radius 1.2)" in text
@@ -527,6 +528,7 @@ def test_cli_table1_noisy_targets_options(shared_tmp, capsys):
     (["--noise", "-0.1"], "--noise = -0.1"),
     (["--force-degree", "-2"], "force_degree"),
     (["--force-basis", "polynomial", "--mode", "alternating"], "force_basis"),
+    (["--noise-fraction", "-1"], "noise_fraction"),
 ])
 def test_cli_table1_bad_noise_options_write_nothing(shared_tmp, capsys, extra, message):
     out = shared_tmp / "never_noise"
@@ -611,4 +613,10 @@ def test_noisy_targets_recovered_with_polynomial_forces(md):
     assert res.reason == "converged", res.reason
     assert abs(res.E["inner"] / 100.0 - 1) < 0.05, res.E
     assert res.iterations < 150
+    # the noise floor of the stopping rule stops sooner, at an E the data cannot tell apart
+    floored = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=4,
+                                           noise_fraction=0.1))
+    assert floored.reason == "converged"
+    assert floored.iterations < res.iterations
+    assert abs(floored.E["inner"] / res.E["inner"] - 1) < 0.005, (floored.E, res.E)
     rf.fp.destroy()

@@ -103,11 +103,14 @@ class EstimateOptions:
         if self.force_basis not in FORCE_BASES:
             raise SceneError(f"force_basis = {self.force_basis!r}, expected one of {FORCE_BASES}")
         if self.force_basis == "polynomial" and (self.mode != "joint"
-                                                 or self.force_variables != "displacement"):
-            raise SceneError("force_basis = 'polynomial' needs mode = 'joint' and "
+                                                 or self.force_variables != "displacement"
+                                                 or self.stopping != "scaled"):
+            raise SceneError("force_basis = 'polynomial' needs mode = 'joint', "
                              "force_variables = 'displacement' (it spans force-node "
-                             f"displacements), got mode = {self.mode!r}, force_variables = "
-                             f"{self.force_variables!r}")
+                             "displacements) and stopping = 'scaled' (the paper's |dPhi/dF| "
+                             "rule sees gradient components outside the basis), got mode = "
+                             f"{self.mode!r}, force_variables = {self.force_variables!r}, "
+                             f"stopping = {self.stopping!r}")
         if not isinstance(self.force_degree, int) or self.force_degree < 0:
             raise SceneError(f"force_degree = {self.force_degree!r}, expected an integer >= 0")
         if self.initial_forces not in ("dirichlet", "zero"):

@@ -349,6 +349,7 @@ def test_two_trial_records_two_trials(md):
     ({"force_degree": -1}, "force_degree"),
     ({"force_basis": "polynomial", "mode": "alternating"}, "force_basis"),
     ({"force_basis": "polynomial", "force_variables": "force"}, "force_basis"),
+    ({"force_basis": "polynomial", "stopping": "paper"}, "force_basis"),
 ])
 def test_bad_options_raise_scene_error(kwargs, name):
     with pytest.raises(SceneError, match=name) as info:

@@ -227,14 +227,29 @@ class ReducedFunctional:
         return Q
 
     def polynomial_force_basis(self, degree: int) -> np.ndarray:
-        """:func:`polynomial_basis` on the force nodes, without the rigid-body motions on
-        floating scenes (they produce no force: the rigid controls c carry them)."""
-        B = polynomial_basis(self.fp.forces.coords, degree)
-        if self._Qf is None or self._Qf.size == 0 or B.size == 0:
-            return B
-        B = B - self._Qf @ (self._Qf.T @ B)
-        U, sv, _ = np.linalg.svd(B, full_matrices=False)
-        return U[:, sv > 1e-8]
+        """Orthonormal basis (3 N_force, m) of force-node displacements that are, on each
+        force boundary separately, polynomials of degree <= ``degree``
+        (:func:`polynomial_basis`): a bladder and a rectum get independent loads. On floating
+        scenes the rigid-body motions are removed (they produce no force: the rigid controls
+        c carry them). Collective (the same basis on every rank)."""
+        fp = self.fp
+        ids = fp.forces.node_ids
+        if len(ids) == 0:
+            return np.zeros((0, 0))
+        blocks = []
+        for bnd in fp.scene.boundaries_with("force"):
+            sel = np.flatnonzero(np.isin(ids, fp.boundary_nodes(bnd.name).node_ids))
+            if len(sel) == 0:
+                continue
+            Bb = polynomial_basis(fp.forces.coords[sel], degree)
+            full = np.zeros((3 * len(ids), Bb.shape[1]))
+            full[(3 * sel[:, None] + np.arange(3)).ravel()] = Bb
+            blocks.append(full)
+        B = np.hstack(blocks)
+        if self._Qf is not None and self._Qf.size:
+            B = B - self._Qf @ (self._Qf.T @ B)
+        U, sv, _ = np.linalg.svd(B, full_matrices=False)  # boundaries may share nodes
+        return U[:, sv > 1e-8 * sv[0]]
 
     def project_forces(self, f: np.ndarray) -> np.ndarray:
         """The equilibrated part P_f f of nodal forces (identity for non-floating scenes)."""

@@ -13,6 +13,7 @@ rank count.
 
 import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -575,6 +576,26 @@ def test_polynomial_basis_orthonormal_with_affine_fields():
     assert polynomial_basis(cube, 2).shape == (1200, 30)  # no dependency off a quadric
     with pytest.raises(SceneError, match="degree"):
         polynomial_basis(X, -1)
+
+
+def test_polynomial_force_basis_per_force_boundary(md):
+    """Two force boundaries (the inner and outer sphere here): each gets its own polynomial
+    space, so a load that is a different affine field on each lies in the span; a floating
+    scene loses only the six rigid motions of the whole body."""
+    base = meshmod.two_spheres_scene(E_inner=100.0, mesh_size=H)
+    scene = dataclasses.replace(base, boundaries=tuple(
+        dataclasses.replace(b, role="force") for b in base.boundaries))
+    targets = synthetic_targets(base, md, E_true={"inner": 100.0}, inward=0.75)
+    rf = ReducedFunctional(ForwardProblem(scene, md), targets)
+    B = rf.polynomial_force_basis(2)
+    assert B.shape == (rf.n_F, 2 * 3 * 9 - 6)  # 9 harmonics of degree <= 2 per sphere
+    np.testing.assert_allclose(B.T @ B, np.eye(B.shape[1]), atol=1e-10)
+    X = rf.fp.forces.coords
+    inner = np.linalg.norm(X, axis=1) < 3.4
+    w = np.where(inner[:, None], X @ np.diag([0.1, -0.2, 0.3]), X @ np.diag([-0.3, 0.0, 0.1]))
+    w = rf.project_forces(w.ravel())  # without its rigid part (the controls c carry that)
+    assert np.linalg.norm(w - B @ (B.T @ w)) < 1e-10 * np.linalg.norm(w)
+    rf.fp.destroy()
 
 
 def test_force_basis_variables_gradient(md):

@@ -34,8 +34,21 @@ class _RankZero(logging.Filter):
         return MPI.COMM_WORLD.rank == 0
 
 
+class _Stdout(logging.StreamHandler):
+    """A handler on whatever sys.stdout is when a record is emitted (pytest's capture,
+    Jupyter and callers of main() replace it; a stream bound at setup may be closed)."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stdout
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
+
+
 def _setup_logging(verbose: bool) -> None:
-    handler = logging.StreamHandler(sys.stdout)
+    handler = _Stdout()
     handler.addFilter(_RankZero())
     handler.setFormatter(logging.Formatter("%(message)s"))
     pkg = logging.getLogger("femreg_fenicsx")

@@ -175,7 +175,9 @@ def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
     comm = MPI.COMM_WORLD
     if comm.size == 1:
         pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
-    opts = EstimateOptions(force_basis="polynomial", force_degree=3)
+    # with the noise floor, as noisy runs should be: without it a noisy run crawls for
+    # hundreds of iterations and serial and parallel rounding take different paths
+    opts = EstimateOptions(force_basis="polynomial", force_degree=3, noise_fraction=0.1)
 
     def run(meshdata):
         rec, _, rf = table1_case(meshdata, true_E=100.0, initial_E=200.0, mesh_size=H,

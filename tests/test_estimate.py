@@ -171,11 +171,13 @@ def test_serial_equals_parallel(sphere_msh, md):
 @pytest.mark.mpi
 def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
     """Noisy targets (seeded: the same noise on every rank), denoised, polynomial force
-    basis: the recovered E on COMM_WORLD equals a serial run on the same .msh to 1e-4.
-    (Not 1e-8 as on exact targets: the misfit of a noisy target is rough on small scales, so
-    the last-digit differences of serial and parallel solves grow along the run. Measured:
-    1e-8 on Debian's 0.5.2, 1.7e-5 with the wheel's 0.11 over 55 iterations; the
-    statistical uncertainty of E here is about 1e-2.)"""
+    basis: the recovered E on COMM_WORLD equals a serial run on the same .msh to 1e-3, the
+    stopping tolerance of this run (the noise floor: 0.1 σ̂/√curvature ≈ 7e-4 in ln E).
+    Not 1e-8 as on exact targets: the misfit of a flat-faceted noisy target has kinks, so
+    the last-digit differences of serial and parallel solves grow along the run, and the
+    two stop at different points inside the tolerance. Measured: 1e-8 with Debian's 0.5.2,
+    1.7e-5 with the wheel's 0.11, 2.6e-4 with 0.9 (55 iterations each); the statistical
+    uncertainty of E here is about 1e-2."""
     comm = MPI.COMM_WORLD
     if comm.size == 1:
         pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
@@ -192,7 +194,7 @@ def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
     par = run(md)
     ser = _serial_on_rank0(lambda: run(meshmod.load(sphere_msh(H), MPI.COMM_SELF)))
     assert par["dofs"] == ser["dofs"]
-    assert abs(par["E"] - ser["E"]) <= 1e-4 * abs(ser["E"]), (par, ser)
+    assert abs(par["E"] - ser["E"]) <= 1e-3 * abs(ser["E"]), (par, ser)
 
 
 # --- history, checkpoint, resume -----------------------------------------------------------------

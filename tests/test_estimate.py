@@ -172,7 +172,7 @@ def test_serial_equals_parallel(sphere_msh, md):
 def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
     """Noisy targets (seeded: the same noise on every rank), denoised, polynomial force
     basis: the recovered E on COMM_WORLD equals a serial run on the same .msh to 1e-3, the
-    stopping tolerance of this run (the noise floor: 0.1 σ̂/√curvature ≈ 7e-4 in ln E).
+    stopping tolerance of this run (the noise floor: 0.1 σ̂/√curvature ≈ 6e-4 in ln E).
     Not 1e-8 as on exact targets: the misfit of a flat-faceted noisy target has kinks, so
     the last-digit differences of serial and parallel solves grow along the run, and the
     two stop at different points inside the tolerance. Measured: 1e-8 with Debian's 0.5.2,

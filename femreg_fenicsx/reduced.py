@@ -65,7 +65,9 @@ def polynomial_basis(coords: np.ndarray, degree: int) -> np.ndarray:
     centred coordinates scaled to unit radius and orthonormalized by an SVD; directions that
     vanish on the points (e.g. x² + y² + z² − 1 on a sphere) are dropped, so m <= 3
     C(degree + 3, 3). Degree 1 already holds every affine field (translations, rotations,
-    uniform stretch); the same inputs give the same basis on every rank.
+    uniform stretch). Not collective, and not a basis to share between ranks as computed:
+    symmetric point sets give equal singular values, whose vectors are any rotation of their
+    subspace (:meth:`ReducedFunctional.polynomial_force_basis` broadcasts rank 0's).
     """
     if not isinstance(degree, int) or degree < 0:
         raise SceneError(f"polynomial_basis: degree = {degree!r}, expected an integer >= 0")
@@ -231,7 +233,7 @@ class ReducedFunctional:
         force boundary separately, polynomials of degree <= ``degree``
         (:func:`polynomial_basis`): a bladder and a rectum get independent loads. On floating
         scenes the rigid-body motions are removed (they produce no force: the rigid controls
-        c carry them). Collective (the same basis on every rank)."""
+        c carry them). Collective (the same basis on every rank: rank 0's, broadcast)."""
         fp = self.fp
         ids = fp.forces.node_ids
         if len(ids) == 0:
@@ -245,11 +247,17 @@ class ReducedFunctional:
             full = np.zeros((3 * len(ids), Bb.shape[1]))
             full[(3 * sel[:, None] + np.arange(3)).ravel()] = Bb
             blocks.append(full)
-        B = np.hstack(blocks)
-        if self._Qf is not None and self._Qf.size:
-            B = B - self._Qf @ (self._Qf.T @ B)
-        U, sv, _ = np.linalg.svd(B, full_matrices=False)  # boundaries may share nodes
-        return U[:, sv > 1e-8 * sv[0]]
+        B = None
+        if fp.comm.rank == 0:
+            B = np.hstack(blocks)
+            if self._Qf is not None and self._Qf.size:
+                B = B - self._Qf @ (self._Qf.T @ B)
+            U, sv, _ = np.linalg.svd(B, full_matrices=False)  # boundaries may share nodes
+            B = U[:, sv > 1e-8 * sv[0]]
+        # on rank 0 only, then broadcast: the singular values are nearly all 1, so the
+        # singular vectors are any rotation of that subspace, and last-digit differences
+        # (threaded BLAS) would give every rank a different basis
+        return fp.comm.bcast(B, root=0)
 
     def project_forces(self, f: np.ndarray) -> np.ndarray:
         """The equilibrated part P_f f of nodal forces (identity for non-floating scenes)."""

@@ -597,6 +597,9 @@ def test_polynomial_force_basis_per_force_boundary(md):
     rf = ReducedFunctional(ForwardProblem(scene, md), targets)
     B = rf.polynomial_force_basis(2)
     assert B.shape == (rf.n_F, 2 * 3 * 9 - 6)  # 9 harmonics of degree <= 2 per sphere
+    # bit-identical on every rank (degenerate singular vectors once differed between ranks
+    # under mpirun and broke the gradient of the optimizer's variables)
+    assert all(np.array_equal(B, other) for other in MPI.COMM_WORLD.allgather(B))
     np.testing.assert_allclose(B.T @ B, np.eye(B.shape[1]), atol=1e-10)
     X = rf.fp.forces.coords
     inner = np.linalg.norm(X, axis=1) < 3.4

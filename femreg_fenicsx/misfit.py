@@ -180,9 +180,11 @@ def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
 
     Unlike Laplacian or Taubin smoothing it does not shrink curved surfaces: a quadric
     reproduces a sphere up to O(radius⁴/R³). Neighbours and weights come from the mesh
-    topology, not from the noisy positions: distance-based weights favour the noisy points
-    below a curved surface (their tangential distance shrinks) and bias it inward by about
-    2σ²/R. Noise of standard deviation σ along the normal falls to about σ·√(6/n), n the
+    topology, and tangential positions from the previous pass, not from the noisy points:
+    on a curved surface a point's tangential offset grows with its height noise, and that
+    correlation pulls the fit inward by about 2σ²/R (−9e-4 for σ = 0.0375, R = 3 with both
+    taken from the noisy points, −7.7e-4 with ring weights alone, −7e-5 as built). Noise of
+    standard deviation σ along the normal falls to about σ·√(6/n), n the
     neighbours used; pick ``radius`` at least the estimation mesh's size, so that every target
     vertex enters the fit near some moving vertex. ``passes`` > 1 refits in the frame of the
     previous fit's normals and tangential positions. Returns the new vertices (and the

@@ -499,8 +499,8 @@ def test_jet_denoise_keeps_a_clean_sphere():
 def test_jet_denoise_reduces_noise_without_shrinking():
     """Normal noise σ = 0.0375 on a sphere of radius 3 (2562 vertices, edge 0.23): the
     spread of the radii falls by more than 2× and their mean stays where the noisy mean
-    is, to 2e-4. (Distance-based weights or noisy tangential positions put the mean
-    2σ²/R ≈ 9e-4 inside; Laplacian smoothing shrinks the sphere more still.)"""
+    is, to 2e-4. (Tangential positions from the noisy points put the mean about
+    2σ²/R ≈ 8e-4 inside; Laplacian smoothing shrinks the sphere more still.)"""
     for seed in range(3):
         t, Vn = _noisy_sphere(seed)
         r_noisy = np.linalg.norm(Vn, axis=1)

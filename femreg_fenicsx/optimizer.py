@@ -399,6 +399,7 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
     """The stopping rule (see the module docstring)."""
     gE, gF = g[rf.E_slice], g[rf.F_slice]
     f = x[rf.F_slice]
+    sigma = rf.rms(x)  # σ̂ of the noise floors below
     if opts.stopping == "scaled" and dtn is not None:
         # displacement-parametrized forces: the step they would still move their nodes by
         gw = dtn.apply(gF) if rf.n_F else gF
@@ -406,8 +407,6 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
             gw = basis @ (basis.T @ gw)
         # noise floor: the RMS residual σ̂ over the moving vertices sets how well a node
         # displacement is determined (σ̂ per free component, spread over the nodes by a basis)
-        n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
-        sigma = math.sqrt(2.0 * rf(x) / max(n_v, 1))
         n_free = basis.shape[1] if basis is not None else rf.n_F
         f_floor = opts.noise_fraction * sigma * math.sqrt(n_free / max(rf.n_F, 1))
         f_ok = rf.n_F == 0 or np.sqrt(np.mean(gw**2)) < max(opts.f_step_tol * s_f, f_floor)
@@ -423,8 +422,6 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
     steps, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
     # noise floor: σ̂/√curvature is (a lower bound of) the standard deviation of ln E that the
     # residuals leave; a step far below it changes nothing that the data can tell
-    n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
-    sigma = math.sqrt(2.0 * rf(x) / max(n_v, 1))
     floor = opts.noise_fraction * sigma / np.sqrt(np.maximum(curv, 1e-300))
     return bool(np.all(steps < np.maximum(opts.lnE_step_tol, floor)))
 

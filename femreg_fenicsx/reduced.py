@@ -238,17 +238,19 @@ class ReducedFunctional:
         ids = fp.forces.node_ids
         if len(ids) == 0:
             return np.zeros((0, 0))
-        blocks = []
-        for bnd in fp.scene.boundaries_with("force"):
-            sel = np.flatnonzero(np.isin(ids, fp.boundary_nodes(bnd.name).node_ids))
-            if len(sel) == 0:
-                continue
-            Bb = polynomial_basis(fp.forces.coords[sel], degree)
-            full = np.zeros((3 * len(ids), Bb.shape[1]))
-            full[(3 * sel[:, None] + np.arange(3)).ravel()] = Bb
-            blocks.append(full)
+        # node sets on every rank (collective); the bases on rank 0 only
+        members = [fp.boundary_nodes(b.name).node_ids for b in fp.scene.boundaries_with("force")]
         B = None
         if fp.comm.rank == 0:
+            blocks = []
+            for node_ids in members:
+                sel = np.flatnonzero(np.isin(ids, node_ids))
+                if len(sel) == 0:
+                    continue
+                Bb = polynomial_basis(fp.forces.coords[sel], degree)
+                full = np.zeros((3 * len(ids), Bb.shape[1]))
+                full[(3 * sel[:, None] + np.arange(3)).ravel()] = Bb
+                blocks.append(full)
             B = np.hstack(blocks)
             if self._Qf is not None and self._Qf.size:
                 B = B - self._Qf @ (self._Qf.T @ B)

@@ -13,6 +13,7 @@ from pathlib import Path
 from mpi4py import MPI
 
 from femreg_fenicsx.misfit import closest_point_backend
+from femreg_fenicsx.report import write_json
 
 comm = MPI.COMM_WORLD
 
@@ -85,3 +86,18 @@ def machine_info() -> dict[str, object]:
             "hostname": platform.node(), "python_executable": sys.executable,
             "git_commit": git_commit(), "closest_point_backend": closest_point_backend(),
             "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
+
+
+def write_results(stem: Path | str, res: dict, markdown, plot, *, echo: bool = True) -> None:
+    """The three result files of a benchmark: ``stem.json`` (collective), ``stem.md`` from
+    ``markdown(res)`` and ``stem.png`` from ``plot(res, path)`` on rank 0, which also prints
+    the markdown with ``echo``. Collective (ends with a barrier)."""
+    write_json(Path(f"{stem}.json"), res, comm)
+    if comm.rank == 0:
+        text = markdown(res)
+        Path(f"{stem}.md").write_text(text)
+        plot(res, Path(f"{stem}.png"))
+        if echo:
+            print(text, flush=True)
+            print(f"wrote {stem}.json/.md/.png", flush=True)
+    comm.Barrier()

@@ -68,7 +68,7 @@ def tmax(dt: float) -> float:
     return comm.allreduce(dt, op=MPI.MAX)
 
 
-from _machine import default_env, machine_info  # noqa: E402  (shared with the other benchmarks)
+from _machine import default_env, machine_info, write_results  # noqa: E402  (shared with the other benchmarks)
 
 
 def stamp() -> dict[str, object]:
@@ -432,10 +432,7 @@ def main(argv: list[str] | None = None) -> int:
         for key in [k for k in res.get("partial", {}) if k.startswith(f"{part}:")]:
             res["partial"].pop(key)
         say(f"part {part} done in {r['part_wall_s']:.0f} s")
-        write_json(Path(f"{stem}.json"), res, comm)
-        if comm.rank == 0:
-            Path(f"{stem}.md").write_text(markdown(res))
-            plot(res, Path(f"{stem}.png"))
+        write_results(stem, res, markdown, plot, echo=False)
     if comm.rank == 0:
         print(markdown(res), flush=True)
         print(f"wrote {stem}.json/.md/.png", flush=True)

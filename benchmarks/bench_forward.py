@@ -97,7 +97,7 @@ def timed(fn, *args, **kwargs):
 
 # --- machine --------------------------------------------------------------------------------
 
-from _machine import cpu_info, default_env, git_commit  # noqa: E402  (shared)
+from _machine import cpu_info, default_env, git_commit, write_results  # noqa: E402  (shared)
 
 
 def machine_info() -> dict[str, object]:
@@ -369,14 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     res["orders"] = orders(res["sizes"])
     res["loadavg_at_end"] = list(os.getloadavg())
     res["total_s"] = comm.allreduce(time.perf_counter() - T_START, op=MPI.MAX)
-    write_json(Path(f"{stem}.json"), res, comm)
-    if comm.rank == 0:
-        md = markdown(res)
-        Path(f"{stem}.md").write_text(md)
-        plot(res, Path(f"{stem}.png"))
-        print(md, flush=True)
-        print(f"wrote {stem}.json/.md/.png", flush=True)
-    comm.Barrier()
+    write_results(stem, res, markdown, plot)
     return 0
 
 

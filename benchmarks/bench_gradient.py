@@ -83,7 +83,7 @@ def timed(fn, *args, **kwargs):
 
 # --- machine ----------------------------------------------------------------------------------
 
-from _machine import default_env, machine_info  # noqa: E402  (shared with the other benchmarks)
+from _machine import default_env, machine_info, write_results  # noqa: E402  (shared with the other benchmarks)
 
 # --- instrumentation: time spent in the closest-point misfit inside ReducedFunctional ---------
 
@@ -483,14 +483,7 @@ def main(argv: list[str] | None = None) -> int:
         write_json(Path(f"{stem}.json"), res, comm)
     res["loadavg_at_end"] = list(os.getloadavg())
     res["total_s"] = tmax(time.perf_counter() - T_START)
-    write_json(Path(f"{stem}.json"), res, comm)
-    if comm.rank == 0:
-        text = markdown(res)
-        Path(f"{stem}.md").write_text(text)
-        plot(res, Path(f"{stem}.png"))
-        print(text, flush=True)
-        print(f"wrote {stem}.json/.md/.png", flush=True)
-    comm.Barrier()
+    write_results(stem, res, markdown, plot)
     return 0
 
 

@@ -43,7 +43,7 @@ import numpy as np
 import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must be initialised before petsc4py)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import default_env, machine_info  # noqa: E402
+from _machine import default_env, machine_info, write_results  # noqa: E402
 
 from femreg_fenicsx.experiments import (  # noqa: E402
     PAPER_TABLE1,
@@ -239,11 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_bound:
         say("linearized bound ...")
         res["bound"] = linearized_std(h, h_t, true_E, args.noise, args.force_degree)
-    write_json(Path(f"{stem}.json"), res, comm)
-    if comm.rank == 0:
-        Path(f"{stem}.md").write_text(markdown(res))
-        plot(res, Path(f"{stem}.png"))
-        print(markdown(res), flush=True)
+    write_results(stem, res, markdown, plot)
     return 0
 
 

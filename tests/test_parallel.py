@@ -23,11 +23,8 @@ H = 0.4
 TOL = 1e-10
 
 
-@pytest.fixture(scope="module")
-def sphere_pair(sphere_msh):
-    """(serial, parallel) ForwardProblems of the floating two-sphere scene."""
-    path = sphere_msh(H)
-    scene = meshmod.two_spheres_scene(mesh_size=H)
+def _serial_and_parallel(scene, path):
+    """(serial, parallel) ForwardProblems of ``scene`` on the .msh ``path``; destroyed after."""
     serial = ForwardProblem(scene, meshmod.load(path, MPI.COMM_SELF),
                             options_prefix="femreg_serial_")
     par = ForwardProblem(scene, meshmod.load(path, MPI.COMM_WORLD),
@@ -38,14 +35,15 @@ def sphere_pair(sphere_msh):
 
 
 @pytest.fixture(scope="module")
+def sphere_pair(sphere_msh):
+    """(serial, parallel) ForwardProblems of the floating two-sphere scene."""
+    yield from _serial_and_parallel(meshmod.two_spheres_scene(mesh_size=H), sphere_msh(H))
+
+
+@pytest.fixture(scope="module")
 def box_pair(box_msh, box_scene):
-    serial = ForwardProblem(box_scene, meshmod.load(box_msh, MPI.COMM_SELF),
-                            options_prefix="femreg_serial_")
-    par = ForwardProblem(box_scene, meshmod.load(box_msh, MPI.COMM_WORLD),
-                         options_prefix="femreg_parallel_")
-    yield serial, par
-    par.destroy()
-    serial.destroy()
+    """(serial, parallel) ForwardProblems of the layered box (fixed bottom face)."""
+    yield from _serial_and_parallel(box_scene, box_msh)
 
 
 def test_same_mesh_and_node_sets(sphere_pair, box_pair):

@@ -2,7 +2,7 @@
 SHELL := /bin/bash
 .DEFAULT_GOAL := help
 
-.PHONY: help setup setup-wheel chroot run test test-wheel test-chroot lint ci clean clean-chroot
+.PHONY: help setup setup-lint setup-wheel chroot run test test-wheel test-chroot lint ci clean clean-chroot
 
 help:
 	@echo "make run          install what is missing (Debian env), then femreg table1 -o out/table1"
@@ -15,6 +15,9 @@ help:
 setup:
 	bash scripts/setup-debian.sh
 
+setup-lint:
+	bash scripts/setup-debian.sh --lint
+
 setup-wheel:
 	bash scripts/setup-wheel.sh
 
@@ -24,10 +27,10 @@ chroot:
 run: setup
 	.venv/bin/femreg table1 -o out/table1
 
-test: setup
+test: setup-lint
 	bash scripts/run-tests.sh debian serial mpi lint
 
-lint: setup
+lint: setup-lint
 	bash scripts/run-tests.sh debian lint
 
 test-wheel: setup-wheel

@@ -177,6 +177,18 @@ def _check_denoise(args: argparse.Namespace) -> None:
         raise FemregError(f"--denoise-targets = {args.denoise_targets}, expected a radius >= 0")
 
 
+def _smooth_levels(args: argparse.Namespace, other_mesh: bool = False) -> int:
+    """--smooth-targets, by default 2 for denoised targets or targets from another mesh:
+    faceted targets make the misfit rough (each vertex's closest facet switches), which
+    biases E and lets runs on different rank counts end apart (README "Parallel runs")."""
+    smooth = args.smooth_targets
+    if smooth is None:
+        smooth = 2 if (args.denoise_targets > 0 or other_mesh) else 0
+    if smooth < 0:
+        raise FemregError(f"--smooth-targets = {smooth}, expected a number of levels >= 0")
+    return smooth
+
+
 def _pairs(items: list[str], what: str) -> dict[str, str]:
     out = {}
     for item in items or []:
@@ -201,6 +213,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     scene = Scene.from_toml(args.scene)
     opts = _options(args)
     _check_denoise(args)
+    smooth = _smooth_levels(args)
     files = _pairs(args.target, "--target")
     true_E = {k: float(v) for k, v in _pairs(args.true_E, "--true-E").items()}
     if files and args.synthetic_inward is not None:
@@ -212,12 +225,12 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         raise FemregError(f"--resume: no checkpoint {str(Path(args.output) / 'state.npz')!r}")
     comm = MPI.COMM_WORLD
     targets = {name: TargetSurface.from_file(path, name).denoised(args.denoise_targets)
-               .smoothed(args.smooth_targets) for name, path in files.items()}
+               .smoothed(smooth) for name, path in files.items()}
     md = meshmod.for_scene(scene, comm)
     if args.synthetic_inward is not None:
         scene.with_E(true_E)  # validates the names
         targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward,
-                                    denoise=args.denoise_targets, smooth=args.smooth_targets)
+                                    denoise=args.denoise_targets, smooth=smooth)
     fp = ForwardProblem(scene, md, reuse=args.reuse)
     rf = ReducedFunctional(fp, targets)
     out = _prepare_outdir(args.output)
@@ -258,9 +271,7 @@ def cmd_table1(args: argparse.Namespace) -> int:
             raise FemregError(f"--cases: {unknown} are not Table 1 cases {true_E}")
         pairs = [(t, i) for t, i in zip(true_E, init_E) if t in wanted]
         true_E, init_E = [p[0] for p in pairs], [p[1] for p in pairs]
-    smooth = args.smooth_targets
-    if smooth is None:  # targets from another mesh are faceted differently: smooth them
-        smooth = 2 if args.target_mesh_size else 0
+    smooth = _smooth_levels(args, other_mesh=bool(args.target_mesh_size))
     out = _prepare_outdir(args.output)
     comm = MPI.COMM_WORLD
     _say(f"Table 1: two spheres, mesh size {args.mesh_size}, {comm.size} rank(s), "
@@ -345,8 +356,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--true-E", action="append", metavar="NAME=VALUE",
                    help="true E of a subdomain for synthetic targets")
     e.add_argument("--resume", action="store_true", help="continue from DIR's checkpoint")
-    e.add_argument("--smooth-targets", type=int, default=0, metavar="LEVELS",
-                   help="refine targets onto PN-triangle patches (removes their facet bias)")
+    e.add_argument("--smooth-targets", type=int, default=None, metavar="LEVELS",
+                   help="refine targets onto PN-triangle patches, removing their facet bias "
+                        "(default 2 with --denoise-targets, else 0)")
     _add_estimate_options(e)
     e.set_defaults(func=cmd_estimate)
 
@@ -361,7 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="noise seed of the first case (case k uses seed + k)")
     t.add_argument("--smooth-targets", type=int, default=None, metavar="LEVELS",
                    help="refine targets onto PN-triangle patches, removing their facet bias "
-                        "(default 2 with --target-mesh-size, else 0)")
+                        "(default 2 with --target-mesh-size or --denoise-targets, else 0)")
     t.add_argument("--with-1000", action="store_true", help="add the case true E = 1000")
     t.add_argument("--cases", help="only these true E values, comma separated (e.g. 50,450)")
     _add_estimate_options(t)

@@ -60,7 +60,7 @@ import scipy.optimize
 from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.forward import DirichletToNeumann
 from femreg_fenicsx.misfit import residuals
-from femreg_fenicsx.reduced import ReducedFunctional
+from femreg_fenicsx.reduced import ProfiledLnE, ReducedFunctional
 
 __all__ = ["EstimateOptions", "EstimationResult", "estimate", "initial_forces"]
 
@@ -143,6 +143,9 @@ class EstimationResult:
     history: list[dict[str, Any]]
     timings: dict[str, float]
     trials: list[dict[str, Any]]
+    #: linearized standard deviation of ln E per free subdomain, the forces profiled out,
+    #: for residuals of the final RMS distance (a force basis only; None with nodal forces)
+    lnE_std: dict[str, float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -358,6 +361,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
 
     x = None
     reason = "not started"
+    prof = None
     for trial in range(start_trial, n_trials):
         t_trial = time.perf_counter()
         it_trial0 = counter["it"]
@@ -371,17 +375,21 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                   else np.zeros(rf.n_F))
             E0 = rf.initial_controls()[rf.E_slice] if E_init is None else E_init
             x = rf.join(E0, f0)
-        x, reason = _one_trial(rf, opts, x, trial, rec, counter, t_start, E_min, trials,
-                               on_iteration)
+        x, reason, prof = _one_trial(rf, opts, x, trial, rec, counter, t_start, E_min, trials,
+                                     on_iteration)
         trials.append({"trial": trial + 1, "E": _E_dict(rf, x), "iterations":
                        counter["it"] - it_trial0, "reason": reason,
                        "seconds": time.perf_counter() - t_trial})
     ev = rf.evaluate(x)
     E_all, _ = rf.split(x)
     E = {s.name: float(e) for s, e in zip(rf.fp.scene.subdomains, E_all)}
+    lnE_std = None
+    if prof is not None:
+        lnE_std = {name: float(v) for name, v in zip(rf.E_names, prof.std(ev.rms))}
     return EstimationResult(
         E=E, E_ratio={k: v / E_ref for k, v in E.items()}, x=x, phi=ev.phi,
         rms_error=ev.rms, iterations=counter["it"], reason=reason, history=rec.records,
+        lnE_std=lnE_std,
         timings={"total_s": counter["elapsed0"] + time.perf_counter() - t_start,
                  **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,
                  "adjoint_solves": rf.n_adjoint},
@@ -429,7 +437,8 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
 def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, trial: int,
                rec: _Recorder, counter: dict[str, Any], t_start: float, E_min: float,
                trials: list[dict[str, Any]],
-               on_iteration: Callable[[dict[str, Any]], None] | None) -> tuple[np.ndarray, str]:
+               on_iteration: Callable[[dict[str, Any]], None] | None
+               ) -> tuple[np.ndarray, str, ProfiledLnE | None]:
     scaled = opts.mode == "joint"
     x_rest = x.copy()
     x_rest[rf.F_slice] = 0.0
@@ -446,10 +455,17 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     else:
         s_f = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
     basis = None
+    profile = None
     if dtn is not None and opts.force_basis == "polynomial":
         basis = rf.polynomial_force_basis(opts.force_degree)
         x = x.copy()  # start from the initial forces' part in the basis
         x[rf.F_slice] = dtn.apply(basis @ (basis.T @ w))
+        directions: list[np.ndarray] = []  # the basis as nodal forces S B, made when needed
+
+        def profile(xk: np.ndarray) -> ProfiledLnE:
+            if not directions:
+                directions.append(np.stack([dtn.apply(b) for b in basis.T], axis=1))
+            return rf.profiled_lnE(xk, directions[0])
     # a translation moves all N surface vertices: scale it so its curvature (≈ N/3 per unit)
     # matches that of one force-node displacement component
     n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
@@ -540,7 +556,10 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                     return x, "no descent direction"
 
     try:
-        return _loop()
+        x, reason = _loop()
+        # the profiled Gauss–Newton model at the end: the uncertainty of ln E (basis only)
+        prof = profile(x) if profile is not None and rf.n_E else None
+        return x, reason, prof
     finally:
         if dtn is not None:
             dtn.destroy()

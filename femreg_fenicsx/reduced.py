@@ -49,7 +49,7 @@ from femreg_fenicsx.misfit import (
     residuals,
 )
 
-__all__ = ["Evaluation", "RIGID_CONTROLS", "ReducedFunctional", "polynomial_basis"]
+__all__ = ["Evaluation", "ProfiledLnE", "RIGID_CONTROLS", "ReducedFunctional", "polynomial_basis"]
 
 #: rigid-body coefficients that become controls on floating scenes
 RIGID_CONTROLS = {"none": 0, "translations": 3, "all": 6}
@@ -103,6 +103,24 @@ class Evaluation:
     def rms(self) -> float:
         """RMS surface distance sqrt(Σ|d|² / N)."""
         return float(np.sqrt(2.0 * self.phi / max(self.n_vertices, 1)))
+
+
+@dataclasses.dataclass
+class ProfiledLnE:
+    """:meth:`ReducedFunctional.profiled_lnE`: the Gauss–Newton model of ln E with the
+    forces profiled out. ``step`` and ``inverse_curvature`` ((H⁻¹)_jj) have one entry per
+    free subdomain; ``hessian`` (JᵀJ), ``gradient`` (the adjoint gradient) and ``jtr`` (Jᵀr)
+    are the joint model's, in the variables [ln E, force coefficients, c]."""
+
+    step: np.ndarray
+    inverse_curvature: np.ndarray
+    hessian: np.ndarray
+    gradient: np.ndarray
+    jtr: np.ndarray
+
+    def std(self, sigma: float) -> np.ndarray:
+        """Linearized standard deviation of ln E for residuals of standard deviation σ."""
+        return sigma * np.sqrt(np.maximum(self.inverse_curvature, 0.0))
 
 
 class ReducedFunctional:
@@ -370,6 +388,68 @@ class ReducedFunctional:
             steps[k] = abs(E[j] * grad[k]) / h if h > 0 else np.inf
         y.destroy()
         return (steps, curv) if with_curvature else steps
+
+    def profiled_lnE(self, x: np.ndarray, force_directions: np.ndarray) -> ProfiledLnE:
+        """Gauss–Newton step and curvature of ln E with the forces profiled out.
+
+        The joint Gauss–Newton model of Φ in the variables [ln E_j (free subdomains), a
+        coefficient along each column of ``force_directions`` (nodal force vectors, shape
+        (n_F, m)), the rigid coefficients c] is built from its Jacobian J (residuals per
+        moving vertex, one re-solve per variable) and minimized: the E part of that step,
+        δ = −(H⁻¹ ∇)_E with H = JᵀJ, is where ln E goes once the forces in the span have
+        followed (the Schur complement of the force block), unlike
+        :meth:`lnE_gauss_newton_steps`, which holds F fixed and so calls a valley where E
+        and F trade off converged. (H⁻¹)_EE is the profiled inverse curvature: times the
+        residual variance it is the linearized variance of ln E. Costs n_E + m + (solves)
+        re-solves on the kept factorization; meant for a small m (a force basis).
+        Collective.
+        """
+        ev = self.evaluate(x)
+        grad = self.gradient(x)
+        fp = self.fp
+        E, _ = self.split(x)
+        D = np.asarray(force_directions, dtype=float).reshape(self.n_F, -1)
+        uarr = ev.u.getArray(readonly=True).reshape(-1, 3)
+        jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks],
+                                       self.targets[name])
+               for name, nodes in fp.surfaces.items()}
+        cols: list[np.ndarray] = []  # this rank's rows of J, one column per variable
+        r = np.concatenate([residuals(nodes.local_coords() + uarr[nodes.blocks],
+                                      self.targets[name])[0].ravel()
+                            for name, nodes in fp.surfaces.items()])
+
+        def add_column(du: PETSc.Vec) -> None:
+            darr = du.getArray(readonly=True).reshape(-1, 3)
+            cols.append(np.concatenate(
+                [np.einsum("nij,nj->ni", jac[name], darr[nodes.blocks]).ravel()
+                 for name, nodes in fp.surfaces.items()]))
+
+        y = fp.K.createVecLeft()
+        for j in self._free:
+            fp.K_j[j].mult(ev.u, y)
+            y.scale(-E[j])
+            du = fp.solve(y, project=True)
+            add_column(du)
+            du.destroy()
+        y.destroy()
+        for k in range(D.shape[1]):
+            du = fp.solve_forces(self.project_forces(D[:, k]), project=True)
+            add_column(du)
+            du.destroy()
+        for mode in self._R:
+            add_column(mode)
+        J = np.stack(cols, axis=1) if cols else np.zeros((0, 0))
+        H = fp.comm.allreduce(J.T @ J, op=MPI.SUM)
+        jtr = fp.comm.allreduce(J.T @ r, op=MPI.SUM)
+        # the exact (adjoint) gradient in the same variables; Jᵀr equals it where every
+        # closest point lies inside a target triangle (a check of J)
+        g = np.concatenate([grad[self.E_slice] * x[self.E_slice], D.T @ grad[self.F_slice],
+                            grad[self.c_slice]])
+        Hinv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
+        step = -Hinv @ g
+        n = self.n_E
+        return ProfiledLnE(step=step[:n], inverse_curvature=np.diag(Hinv)[:n].copy(),
+                           hessian=H, gradient=g, jtr=jtr)
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """(Φ, ∇Φ) with one forward and one adjoint solve. Collective."""

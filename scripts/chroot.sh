@@ -27,7 +27,8 @@ LOCK="$FEMREG_CHROOT_BASE/chroot-$SUITE.lock"
 SELF="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)/$(basename "${BASH_SOURCE[0]}")"
 
 stamp_text() {
-    printf 'suite=%s\nvariant=apt\npackages=%s\n' "$SUITE" "$(IFS=,; echo "${FEMREG_RUNTIME_PKGS[*]}")"
+    printf 'suite=%s\nvariant=apt\npackages=%s\nvenv=%s optional=%s\n' "$SUITE" \
+        "$(IFS=,; echo "${FEMREG_RUNTIME_PKGS[*]}")" "$FEMREG_CHROOT_VENV" "${FEMREG_VENV_OPTIONAL_PIP[*]}"
 }
 
 need_root() {
@@ -168,12 +169,17 @@ cmd_ensure() {
         log "reusing the $SUITE chroot at $DIR"
         return 0
     fi
-    if [ -f "$STAMP" ]; then
-        log "package list or suite changed since $DIR was built: rebuilding"
+    if [ -f "$STAMP" ] && ! grep -qx "suite=$SUITE" "$STAMP"; then
+        log "suite changed since $DIR was built: rebuilding"
         build_chroot
     elif [ -x "$DIR/usr/bin/python3" ] && [ -x "$DIR/usr/bin/dpkg" ] \
          && [ -z "$(chroot "$DIR" dpkg --audit 2>&1)" ]; then
-        log "adopting the existing unstamped $SUITE chroot at $DIR (installing what is missing)"
+        if [ -f "$STAMP" ]; then
+            log "package list changed since $DIR was built: installing what is missing"
+        else
+            log "adopting the existing unstamped $SUITE chroot at $DIR (installing what is missing)"
+        fi
+        rm -f "$STAMP"
         if ! "$SELF" complete || ! verify_chroot; then
             log "could not complete $DIR: rebuilding it"
             build_chroot
@@ -183,8 +189,26 @@ cmd_ensure() {
         build_chroot
     fi
     verify_chroot || die "the $SUITE chroot at $DIR does not work after building it"
+    "$SELF" venv || die "could not make the venv $FEMREG_CHROOT_VENV in the $SUITE chroot"
     stamp_text > "$STAMP"
     log "$SUITE chroot ready at $DIR: $(chroot "$DIR" dpkg-query -W -f='${Version}' python3-dolfinx-real | sed 's/^/python3-dolfinx-real /')"
+}
+
+# The chroot's venv: Debian's Python with system site packages and the optional PyPI packages
+# (libigl) under Debian's pins, made by the same common.sh functions as the host's .venv. pip
+# inside reaches PyPI with the host's CA bundle (a bare mmdebstrap chroot lacks the machine's
+# extra CA certificates).
+cmd_venv() {
+    enter_mount_namespace venv-in-ns
+    venv_in_ns
+}
+venv_in_ns() {
+    setup_mounts repo
+    chroot_env
+    cp /etc/ssl/certs/ca-certificates.crt "$DIR/etc/ssl/certs/femreg-host-ca-bundle.crt"
+    chroot "$DIR" /usr/bin/env -i "${CHROOT_ENV[@]}" PIP_CERT=/etc/ssl/certs/femreg-host-ca-bundle.crt \
+        PIP_DISABLE_PIP_VERSION_CHECK=1 /bin/bash -c \
+        '. /femreg/scripts/common.sh && debian_venv "$FEMREG_CHROOT_VENV" && { venv_pip_optional "$FEMREG_CHROOT_VENV" "${FEMREG_VENV_OPTIONAL_PIP[@]}" || true; } && "$FEMREG_CHROOT_VENV/bin/python" -c "import dolfinx"'
 }
 
 cmd_run() {  # cmd_run CMD...   (cwd /femreg inside)
@@ -213,6 +237,8 @@ case "${1:-}" in
     complete) cmd_complete ;;                      # internal: see cmd_ensure
     complete-in-ns) complete_in_ns ;;              # internal: already in the mount namespace
     verify) cmd_verify ;;                          # internal: see cmd_ensure
+    venv) cmd_venv ;;                              # internal: see cmd_ensure
+    venv-in-ns) venv_in_ns ;;
     verify-in-ns) verify_in_ns ;;
     path) echo "$DIR" ;;
     remove)

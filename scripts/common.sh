@@ -3,12 +3,15 @@
 
 # ---- the one place that lists Debian packages -------------------------------------------
 # What a DOLFINx test environment needs on Debian (host and chroot alike).
+# python3-venv and python3-setuptools: the venv and an offline (--no-build-isolation)
+# editable install of femreg_fenicsx, in the host's .venv and in the chroot's venv alike.
 FEMREG_RUNTIME_PKGS=(
     python3-dolfinx-real python3-gmsh python3-scipy python3-pytest
-    libopenblas0-pthread python3-matplotlib python3-meshio
+    libopenblas0-pthread python3-matplotlib python3-meshio python3-venv python3-setuptools
 )
-# Extra host packages: venv support and the chroot builder.
-FEMREG_HOST_PKGS=("${FEMREG_RUNTIME_PKGS[@]}" python3-venv mmdebstrap)
+# Host packages of `make run` / `make test` (the chroot builder, mmdebstrap, is installed only
+# by scripts/chroot.sh).
+FEMREG_HOST_PKGS=("${FEMREG_RUNTIME_PKGS[@]}")
 # System libraries that PyPI's gmsh wheel (libgmsh.so) links against but does not ship
 # (they pull in libgl1, libx11-6, libxrender1, libxfixes3, libxext6, libfontconfig1).
 FEMREG_WHEEL_SYSLIBS=(libglu1-mesa libxcursor1 libxft2 libxinerama1 libgomp1)
@@ -17,9 +20,12 @@ FEMREG_WHEEL_SYSLIBS=(libglu1-mesa libxcursor1 libxft2 libxinerama1 libgomp1)
 FEMREG_RUFF_SPEC="${FEMREG_RUFF_SPEC:-ruff==0.17.7}"
 # PyPI packages of the wheel stack (scripts/setup-wheel.sh).
 FEMREG_WHEEL_PIP=(dolfinx-solver-real gmsh scipy pytest matplotlib meshio libigl)
-# Optional PyPI packages for the Debian venv, installed under the Debian-pinned constraints
-# (libigl: AABB-tree closest points; without it femreg_fenicsx uses its exact scipy fallback).
+# Optional PyPI packages for the Debian venvs (host and chroot), installed under the
+# Debian-pinned constraints (libigl: AABB-tree closest points; without it femreg_fenicsx uses
+# its exact scipy fallback). A failure to install one is logged, not fatal.
 FEMREG_VENV_OPTIONAL_PIP=(libigl)
+# The chroot's venv (inside the chroot): Debian's Python with system site packages + the above.
+FEMREG_CHROOT_VENV=/opt/femreg-venv
 
 FEMREG_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export FEMREG_ROOT
@@ -87,3 +93,36 @@ other_suite() {
 
 FEMREG_CHROOT_BASE="${FEMREG_CHROOT_BASE:-/var/cache/femreg}"
 chroot_dir() { printf '%s/chroot-%s\n' "$FEMREG_CHROOT_BASE" "${1:-$(other_suite)}"; }
+
+# ---- Debian venvs ------------------------------------------------------------------------
+# (Re)create VENV from /usr/bin/python3 with --system-site-packages unless it already is one,
+# and write VENV/constraints.txt: every Python distribution Debian installed, pinned to
+# Debian's version, so that no pip install into VENV replaces the ABI-bound numpy, mpi4py,
+# petsc4py or scipy.
+debian_venv() {  # debian_venv VENV
+    local venv="$1" vpy="$1/bin/python"
+    if [ -x "$vpy" ] && grep -qx 'include-system-site-packages = true' "$venv/pyvenv.cfg" \
+       && grep -qx 'home = /usr/bin' "$venv/pyvenv.cfg" && "$vpy" -c 'import dolfinx' 2>/dev/null; then
+        :
+    else
+        log "creating $venv from /usr/bin/python3 (--system-site-packages)"
+        rm -rf "$venv"
+        /usr/bin/python3 -m venv --system-site-packages "$venv"
+    fi
+    "$vpy" "$FEMREG_ROOT/scripts/debian_pins.py" "$venv/constraints.txt"
+}
+
+# pip install each of "$@" into VENV under its Debian pins; log (not fail) what does not
+# install, and return 1 if anything did not (so that the caller does not stamp the setup as
+# complete and retries next time). Short timeouts: an unreachable PyPI must not stall `make run`.
+venv_pip_optional() {  # venv_pip_optional VENV PKG...
+    local venv="$1" pkg rc=0; shift
+    for pkg in "$@"; do
+        if ! "$venv/bin/python" -m pip install -q --retries 1 --timeout 30 \
+                -c "$venv/constraints.txt" "$pkg"; then
+            log "optional $pkg not installable under Debian's pins (or PyPI unreachable): using the fallback"
+            rc=1
+        fi
+    done
+    return "$rc"
+}

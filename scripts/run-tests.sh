@@ -7,7 +7,13 @@
 #            chroot  the other Debian release in /var/cache/femreg/chroot-SUITE, its own mpirun
 #     STAGE: serial  PY -m pytest tests -q
 #            mpi     MPIRUN -n 2 PY -m pytest tests -q -m "not serial" -p no:cacheprovider
-#            lint    ruff check femreg_fenicsx            (debian only)
+#                    with one BLAS thread per rank (OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=1:
+#                    Open MPI 5 with --oversubscribe binds no cores, and two OpenBLAS threads
+#                    per rank on two cores made one test file 7x slower); --oversubscribe
+#                    only when the rank count exceeds the cores
+#            lint    ruff check femreg_fenicsx tests scripts (debian
+#                    only; skipped with a
+#                    message when ruff is not installed, a failure under CI)
 #            default: serial mpi (+ lint for debian)
 #
 # Environment knobs:
@@ -33,9 +39,8 @@ case "$ENV_NAME" in
         [ -x "${PY[0]}" ] || die "no .venv: run scripts/setup-debian.sh (or make test) first"
         launcher=/usr/bin/mpirun.openmpi; [ -x "$launcher" ] || launcher=/usr/bin/mpirun
         MPIRUN=("$launcher")
-        # OpenMPI refuses root without these; --oversubscribe lets -n exceed the detected slots.
+        # OpenMPI refuses root without this; --oversubscribe (below) lets -n exceed the slots.
         [ "$(id -u)" -ne 0 ] || MPIRUN+=(--allow-run-as-root)
-        MPIRUN+=(--oversubscribe)
         WRAP=()
         default_stages=(serial mpi lint) ;;
     wheel)
@@ -45,15 +50,20 @@ case "$ENV_NAME" in
         WRAP=()
         default_stages=(serial mpi) ;;
     chroot)
-        # Inside the chroot: its own /usr/bin/python3 and OpenMPI mpirun; the repo is /femreg
-        # (cwd) on PYTHONPATH, OMPI_ALLOW_RUN_AS_ROOT* set by chroot.sh.
-        PY=(/usr/bin/python3)
-        MPIRUN=(mpirun --oversubscribe)
+        # Inside the chroot: its venv on its own /usr/bin/python3 (with libigl, as a user of
+        # that release gets from `make`) and its OpenMPI mpirun; the repo is /femreg (cwd) on
+        # PYTHONPATH, OMPI_ALLOW_RUN_AS_ROOT* set by chroot.sh.
+        PY=("$FEMREG_CHROOT_VENV/bin/python")
+        MPIRUN=(mpirun)
         WRAP=("$FEMREG_ROOT/scripts/chroot.sh" run)
         default_stages=(serial mpi) ;;
     *) die "usage: $0 debian|wheel|chroot [serial|mpi|lint ...]" ;;
 esac
 [ "$#" -gt 0 ] || set -- "${default_stages[@]}"
+# Open MPI: --oversubscribe only where it is needed (with it, Open MPI 5 binds no cores).
+if [ "$ENV_NAME" != wheel ] && [ "$NP" -gt "$(nproc)" ]; then MPIRUN+=(--oversubscribe); fi
+# One BLAS thread per rank (the caller may override).
+BLAS_ENV=(env "OPENBLAS_NUM_THREADS=${OPENBLAS_NUM_THREADS:-1}" "OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}")
 
 # Run one command; map pytest's exit 5 (nothing collected/selected) to failure unless allowed.
 run_stage() {  # run_stage NAME CMD...
@@ -91,11 +101,18 @@ for stage in "$@"; do
         mpi)
             # mpirun/mpiexec exit non-zero when any rank does, so a failure on rank 1 alone fails too.
             run_stage mpi "${WRAP[@]}" timeout --foreground -k 30 "$TIMEOUT" \
-                "${MPIRUN[@]}" -n "$NP" "${PY[@]}" -m pytest tests -q -m "not serial" -p no:cacheprovider --color=no \
+                "${BLAS_ENV[@]}" "${MPIRUN[@]}" -n "$NP" "${PY[@]}" -m pytest tests -q -m "not serial" -p no:cacheprovider --color=no \
                 || failed+=(mpi) ;;
         lint)
             [ "$ENV_NAME" = debian ] || die "lint runs in the debian env only"
-            run_stage lint "$FEMREG_ROOT/.venv/bin/ruff" check femreg_fenicsx || failed+=(lint) ;;
+            if [ -x "$FEMREG_ROOT/.venv/bin/ruff" ]; then
+                run_stage lint "$FEMREG_ROOT/.venv/bin/ruff" check femreg_fenicsx tests scripts || failed+=(lint)
+            elif [ -n "${CI:-}" ]; then
+                log "[$ENV_NAME/lint] FAILED: ruff is not installed in .venv (scripts/setup-debian.sh --lint)"
+                failed+=(lint)
+            else
+                log "[$ENV_NAME/lint] skipped: ruff is not installed in .venv (PyPI unreachable?); 'bash scripts/setup-debian.sh --lint' installs it"
+            fi ;;
         *) die "unknown stage '$stage' (serial, mpi, lint)" ;;
     esac
 done

@@ -255,6 +255,11 @@ def mpi_launcher() -> list[str] | None:
 
 
 def clean_mpi_env() -> dict[str, str]:
-    """os.environ without the variables of this (singleton) MPI process."""
+    """os.environ without the variables of this (singleton) MPI process, with one BLAS
+    thread per rank (as scripts/run-tests.sh launches ranks: two ranks on two cores must
+    not start two OpenBLAS threads each)."""
     drop = ("OMPI_", "PMIX_", "PMI_", "MPIR_", "HYDRA_", "OPAL_", "PRTE_")
-    return {k: v for k, v in os.environ.items() if not k.startswith(drop)}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(drop)}
+    env.setdefault("OPENBLAS_NUM_THREADS", "1")
+    env.setdefault("OMP_NUM_THREADS", "1")
+    return env

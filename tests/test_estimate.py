@@ -29,7 +29,7 @@ from femreg_fenicsx import mesh as meshmod
 from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.experiments import PAPER_TABLE1, synthetic_targets, table1, table1_case
 from femreg_fenicsx.forward import ForwardProblem
-from femreg_fenicsx.optimizer import EstimateOptions, _Variables, estimate
+from femreg_fenicsx.optimizer import EstimateOptions, _Variables, estimate, initial_forces
 from femreg_fenicsx.reduced import ReducedFunctional, polynomial_basis
 from femreg_fenicsx.report import table1_markdown, table1_plot
 
@@ -170,31 +170,80 @@ def test_serial_equals_parallel(sphere_msh, md):
 
 @pytest.mark.mpi
 def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
-    """Noisy targets (seeded: the same noise on every rank), denoised, polynomial force
-    basis: the recovered E on COMM_WORLD equals a serial run on the same .msh to 1e-3, the
-    stopping tolerance of this run (the noise floor: 0.1 σ̂/√curvature ≈ 6e-4 in ln E).
-    Not 1e-8 as on exact targets: the misfit of a flat-faceted noisy target has kinks, so
-    the last-digit differences of serial and parallel solves grow along the run, and the
-    two stop at different points inside the tolerance. Measured: 1e-8 with Debian's 0.5.2,
-    1.7e-5 with the wheel's 0.11, 2.6e-4 with 0.9 (55 iterations each); the statistical
-    uncertainty of E here is about 1e-2."""
+    """Noisy targets (seeded: the same noise on every rank), denoised and PN-smoothed (the
+    CLI's default with denoising), polynomial force basis, with the noise floor: the
+    recovered E on COMM_WORLD equals a serial run on the same .msh to 1e-6 relative, the
+    bound README states, and that bound is below 1e-3 of the reported standard deviation.
+
+    Measured: 1e-12 … 1e-11 on 0.5.2, 0.9 and 0.11 over six noise draws (the same iterates
+    to rounding). On faceted noisy targets (no smoothing) the misfit is rough: the closest
+    facet of each vertex switches, L-BFGS-B crawls along a kinked valley for 30+ iterations
+    while E wanders over about ±1 σ, the rounding differences of 1 and 2 ranks grow about
+    1.3× per evaluation (1e-12 at evaluation 25, 1e-3 at 110), and the two runs stopped up
+    to 0.1–0.45 σ apart (1.2e-3 on 0.9: the failure this test had)."""
     comm = MPI.COMM_WORLD
     if comm.size == 1:
         pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
-    # with the noise floor, as noisy runs should be: without it a noisy run crawls for
-    # hundreds of iterations and serial and parallel rounding take different paths
     opts = EstimateOptions(force_basis="polynomial", force_degree=3, noise_fraction=0.1)
 
     def run(meshdata):
-        rec, _, rf = table1_case(meshdata, true_E=100.0, initial_E=200.0, mesh_size=H,
-                                 options=opts, noise=0.0375, seed=3, denoise=1.2)
+        rec, res, rf = table1_case(meshdata, true_E=100.0, initial_E=200.0, mesh_size=H,
+                                   options=opts, noise=0.0375, seed=3, denoise=1.2, smooth=2)
         rf.fp.destroy()
-        return {"E": rec["recovered_E"], "iterations": rec["iterations"], "dofs": rec["dofs"]}
+        return {"E": rec["recovered_E"], "iterations": rec["iterations"], "dofs": rec["dofs"],
+                "std": res.lnE_std["inner"], "reason": rec["reason"]}
 
     par = run(md)
     ser = _serial_on_rank0(lambda: run(meshmod.load(sphere_msh(H), MPI.COMM_SELF)))
     assert par["dofs"] == ser["dofs"]
-    assert abs(par["E"] - ser["E"]) <= 1e-3 * abs(ser["E"]), (par, ser)
+    assert par["reason"] == ser["reason"] == "converged", (par, ser)
+    assert abs(math.log(par["E"] / ser["E"])) <= 1e-6, (par, ser)
+    assert par["std"] == pytest.approx(ser["std"], rel=1e-6)
+    assert 1e-6 < 1e-3 * ser["std"], ser  # the bound is small against the uncertainty
+
+
+def test_profiled_lnE_model(md):
+    """The profiled Gauss–Newton model of ln E on a noisy case with a polynomial basis:
+    its Jᵀr equals the adjoint gradient (the same derivatives by another route: re-solves
+    per variable instead of one adjoint solve), its E–E curvature is the F-fixed curvature
+    of lnE_gauss_newton_steps, profiling the forces out can only lower the curvature of
+    ln E (Schur complement), and the result reports the profiled standard deviation."""
+    scene = meshmod.two_spheres_scene(E_inner=150.0, mesh_size=H)
+    targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75,
+                                noise=0.0375, seed=1, denoise=1.2, smooth=1)
+    rf = ReducedFunctional(ForwardProblem(scene, md), targets)
+    x = rf.join([150.0], initial_forces(rf))  # sets the forward problem's E to 150
+    dtn = rf.fp.dirichlet_to_neumann()
+    B = rf.polynomial_force_basis(2)
+    D = np.stack([dtn.apply(b) for b in B.T], axis=1)
+    prof = rf.profiled_lnE(x, D)
+    n = 1 + B.shape[1] + rf.n_c
+    assert prof.hessian.shape == (n, n) and prof.gradient.shape == (n,)
+    # to 1e-2: a vertex whose closest point is on a target edge or corner has the Jacobian
+    # d̂d̂ᵀ, not the facet's nnᵀ (measured 7e-3 of the largest component); a wrong column
+    # (sign, a missing S, a rigid mode) is off by the size of the gradient
+    assert np.allclose(prof.jtr, prof.gradient, rtol=0, atol=1e-2 * np.abs(prof.gradient).max())
+    _, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
+    assert prof.hessian[0, 0] == pytest.approx(curv[0], rel=1e-10)
+    assert 1.0 / prof.inverse_curvature[0] < prof.hessian[0, 0]
+    assert prof.std(0.01)[0] == pytest.approx(0.01 * math.sqrt(prof.inverse_curvature[0]))
+    # the E part of the joint step solves the joint normal equations
+    full = np.linalg.solve(prof.hessian, -prof.gradient)
+    assert prof.step[0] == pytest.approx(full[0], rel=1e-8)
+    dtn.destroy()
+    res = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=2,
+                                       noise_fraction=0.1))
+    assert res.lnE_std is not None and 0.001 < res.lnE_std["inner"] < 0.1, res.lnE_std
+    rf.fp.destroy()
+
+
+def test_no_lnE_std_with_nodal_forces(md):
+    """Nodal forces: no profiled uncertainty is reported (E is not determined to first
+    order when every node's force is free)."""
+    rf = _make_rf(md, true_E=100.0, initial_E=200.0)
+    res = estimate(rf, EstimateOptions(max_iterations=2))
+    rf.fp.destroy()
+    assert res.lnE_std is None and res.as_dict()["lnE_std"] is None
 
 
 # --- history, checkpoint, resume -----------------------------------------------------------------

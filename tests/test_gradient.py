@@ -243,7 +243,7 @@ def test_taylor_map_mode(map_rf, x0, parts, candidates):
     for eps0 in candidates:
         changed = np.zeros(len(c0), dtype=bool)
 
-        def probe(y):
+        def probe(y, changed=changed):
             changed[:] |= np.any(grid_cells(map_rf, y) != c0, axis=1)
 
         r0, r1 = taylor(map_rf, x0, dx, eps0, probe=probe)

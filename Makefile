@@ -25,7 +25,7 @@ chroot:
 	bash scripts/chroot.sh ensure
 
 run: setup
-	.venv/bin/femreg table1 -o out/table1
+	.venv/bin/femreg table1 -o out/table1 --overwrite
 
 test: setup-lint
 	bash scripts/run-tests.sh debian serial mpi lint

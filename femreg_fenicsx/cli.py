@@ -14,16 +14,22 @@ from __future__ import annotations
 from mpi4py import MPI
 
 import argparse
+import contextlib
 import dataclasses
 import logging
+import math
+import os
+import socket
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from femreg_fenicsx import __version__, compat
+from femreg_fenicsx.collective import collective
 from femreg_fenicsx.exceptions import FemregError
 
 log = logging.getLogger("femreg")
@@ -69,15 +75,104 @@ def version_text() -> str:
             f"MPI {v['mpi']} (mpi4py {v['mpi4py']})\nPython {v['python']}, numpy {v['numpy']}")
 
 
-def _prepare_outdir(path: str | None) -> Path:
+#: files that mark an output directory as holding a run's results
+RUN_FILES = ("result.json", "history.jsonl", "state.npz", "table1.json", "demo.json")
+LOCK_NAME = ".femreg.lock"
+
+
+def _previous_run(out: Path) -> list[str]:
+    """The result files of an earlier run in ``out`` (and in table1's case folders)."""
+    if not out.is_dir():
+        return []
+    found = [n for n in RUN_FILES if (out / n).exists()]
+    found += sorted(str(p.relative_to(out)) for p in out.glob("case_E*/history.jsonl"))
+    return found
+
+
+def _check_outdir(path: str | None, *, resume: bool = False, overwrite: bool = False) -> Path:
+    """Refuse an output directory that cannot be used, or that holds an earlier run's
+    results unless ``overwrite`` (or ``resume``) says so. Writes nothing. Collective."""
     if path is None:
         raise FemregError("an output directory is required (-o DIR)")
     out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise FemregError(f"output {str(out)!r} exists and is not a directory")
-    if MPI.COMM_WORLD.rank == 0:
+
+    def check() -> None:
+        if out.exists() and not out.is_dir():
+            raise FemregError(f"output {str(out)!r} exists and is not a directory")
+        parent = next((p for p in [out, *out.parents] if p.exists()), Path("."))
+        if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+            raise FemregError(f"output {str(out)!r}: {str(parent)!r} is not a writable directory")
+        found = _previous_run(out)
+        if found and not (resume or overwrite):
+            shown = ", ".join(found[:4]) + (", …" if len(found) > 4 else "")
+            raise FemregError(f"output directory {str(out)!r} holds an earlier run ({shown}): "
+                              "pass --overwrite to replace it"
+                              + (", --resume to continue it" if "state.npz" in found else "")
+                              + ", or choose another -o")
+
+    with collective(MPI.COMM_WORLD, f"output directory {str(out)!r}"):
+        if MPI.COMM_WORLD.rank == 0:
+            check()
+    return out
+
+
+@contextlib.contextmanager
+def _run_lock(out: Path) -> Iterator[Path]:
+    """Create ``out`` and hold ``out/.femreg.lock`` while a run writes there: a second run
+    into the same directory is refused (a lock whose process is gone on this host is taken
+    over). Collective."""
+    comm = MPI.COMM_WORLD
+    lock = out / LOCK_NAME
+    me = f"{os.getpid()} {socket.gethostname()}"
+
+    def take() -> None:
         out.mkdir(parents=True, exist_ok=True)
-    MPI.COMM_WORLD.Barrier()
+        for _ in range(2):
+            try:
+                fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                owner = lock.read_text().split() if lock.is_file() else []
+                if len(owner) == 2 and owner[1] == socket.gethostname() and owner[0].isdigit() \
+                        and not _pid_alive(int(owner[0])):
+                    log.info("taking over the stale lock %s (process %s is gone)", lock, owner[0])
+                    lock.unlink(missing_ok=True)
+                    continue
+                raise FemregError(f"output directory {str(out)!r} is in use by another femreg "
+                                  f"run (process {' on '.join(owner) or '?'}; lock file "
+                                  f"{str(lock)!r}): wait for it, or choose another -o") from None
+            with os.fdopen(fd, "w") as f:
+                f.write(me)
+            return
+
+    with collective(comm, f"output directory {str(out)!r}"):
+        if comm.rank == 0:
+            take()
+    try:
+        yield out
+    finally:
+        if comm.rank == 0:
+            with contextlib.suppress(OSError):
+                if lock.read_text() == me:
+                    lock.unlink()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _prepare_outdir(path: str | None, *, resume: bool = False, overwrite: bool = False) -> Path:
+    """:func:`_check_outdir`, then create it (for commands that write a few files at the
+    end, without a lock). Collective."""
+    out = _check_outdir(path, resume=resume, overwrite=overwrite)
+    with collective(MPI.COMM_WORLD, f"creating the output directory {str(out)!r}"):
+        if MPI.COMM_WORLD.rank == 0:
+            out.mkdir(parents=True, exist_ok=True)
     return out
 
 
@@ -100,11 +195,11 @@ def cmd_forward(args: argparse.Namespace) -> int:
         raise FemregError("give at most one of --pressure and --inward")
     if not scene.boundaries_with("force"):
         raise FemregError(f"scene {scene.name!r} has no 'force' boundary to load")
+    out = _check_outdir(args.output, overwrite=args.overwrite)
     comm = MPI.COMM_WORLD
     t0 = time.perf_counter()
     md = meshmod.for_scene(scene, comm)
     t_mesh = time.perf_counter() - t0
-    out = _prepare_outdir(args.output)
     fp = ForwardProblem(scene, md, solver=args.solver)
     if args.inward is not None:
         center = np.array(args.center, dtype=float)
@@ -125,8 +220,9 @@ def cmd_forward(args: argparse.Namespace) -> int:
         "timings": {"mesh_s": t_mesh, **fp.stats.as_dict()},
         "versions": compat.versions(),
     }
-    write_json(out / "result.json", summary, comm)
-    write_displacement(out / "displacement.xdmf", fp.to_function(u))
+    with _run_lock(out):
+        write_displacement(out / "displacement.xdmf", fp.to_function(u))
+        write_json(out / "result.json", summary, comm)  # last: its presence means done
     _say(f"{scene.name}: {fp.dofs} dofs on {comm.size} rank(s); {treatment}")
     for name, s in summary["surfaces"].items():
         _say(f"  {name}: mean |u| {s['mean_abs_u']:.6g}, mean radial u {s['mean_radial_u']:.6g}")
@@ -141,17 +237,31 @@ def cmd_mesh(args: argparse.Namespace) -> int:
     scene = Scene.from_toml(args.scene)
     if scene.mesh.builder is None:
         raise FemregError(f"scene {scene.name!r} already reads its mesh from a file")
-    if MPI.COMM_WORLD.rank == 0:
-        meshmod.write_msh(scene.mesh.builder, args.output, **dict(scene.mesh.params))
-        _say(f"wrote {args.output}")
+    target = Path(args.output)
+    with collective(MPI.COMM_WORLD, f"writing {str(target)!r}"):
+        if MPI.COMM_WORLD.rank == 0:
+            if target.exists() and not args.overwrite:
+                raise FemregError(f"{str(target)!r} exists: pass --overwrite to replace it")
+            if target.suffix != ".msh":
+                raise FemregError(f"-o {str(target)!r}: expected a .msh file name")
+            tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp.msh")
+            try:
+                meshmod.write_msh(scene.mesh.builder, tmp, **dict(scene.mesh.params))
+                tmp.replace(target)
+            finally:
+                tmp.unlink(missing_ok=True)
+    _say(f"wrote {args.output}")
     return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from femreg_fenicsx.report import forward_demo  # noqa: PLC0415
 
-    out = _prepare_outdir(args.output)
-    table = forward_demo(MPI.COMM_WORLD, mesh_size=args.mesh_size, out=out)
+    if not args.mesh_size > 0:
+        raise FemregError(f"--mesh-size = {args.mesh_size}, expected > 0")
+    out = _check_outdir(args.output, overwrite=args.overwrite)
+    with _run_lock(out):
+        table = forward_demo(MPI.COMM_WORLD, mesh_size=args.mesh_size, out=out)
     _say(table)
     return 0
 
@@ -190,13 +300,29 @@ def _smooth_levels(args: argparse.Namespace, other_mesh: bool = False) -> int:
 
 
 def _pairs(items: list[str], what: str) -> dict[str, str]:
-    out = {}
+    out: dict[str, str] = {}
     for item in items or []:
         if "=" not in item:
             raise FemregError(f"{what} {item!r}: expected NAME=VALUE")
-        k, v = item.split("=", 1)
-        out[k.strip()] = v.strip()
+        k, v = (t.strip() for t in item.split("=", 1))
+        if not k or not v:
+            raise FemregError(f"{what} {item!r}: expected NAME=VALUE with both given")
+        if k in out:
+            raise FemregError(f"{what} {k!r} given twice ({out[k]!r} and {v!r}); give each "
+                              "name once")
+        out[k] = v
     return out
+
+
+def _finite(text: str) -> float:
+    """argparse type: a finite float (no nan, no inf: they would run and write invalid JSON)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return v
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
@@ -215,15 +341,20 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     _check_denoise(args)
     smooth = _smooth_levels(args)
     files = _pairs(args.target, "--target")
-    true_E = {k: float(v) for k, v in _pairs(args.true_E, "--true-E").items()}
+    true_E = {k: _finite_value(v, f"--true-E {k}") for k, v in _pairs(args.true_E, "--true-E").items()}
     if files and args.synthetic_inward is not None:
         raise FemregError("give either --target files or --synthetic-inward, not both")
     if not files and args.synthetic_inward is None:
         raise FemregError("no targets: give --target NAME=FILE for each moving surface, or "
                           "--synthetic-inward D (with --true-E NAME=VALUE)")
-    if args.resume and not (Path(args.output) / "state.npz").is_file():
-        raise FemregError(f"--resume: no checkpoint {str(Path(args.output) / 'state.npz')!r}")
+    if args.resume and args.overwrite:
+        raise FemregError("give at most one of --resume and --overwrite")
+    out = _check_outdir(args.output, resume=args.resume, overwrite=args.overwrite)
     comm = MPI.COMM_WORLD
+    if args.resume:
+        with collective(comm, "--resume"):
+            if comm.rank == 0 and not (out / "state.npz").is_file():
+                raise FemregError(f"--resume: no checkpoint {str(out / 'state.npz')!r}")
     targets = {name: TargetSurface.from_file(path, name).denoised(args.denoise_targets)
                .smoothed(smooth) for name, path in files.items()}
     md = meshmod.for_scene(scene, comm)
@@ -232,25 +363,39 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward,
                                     denoise=args.denoise_targets, smooth=smooth)
     fp = ForwardProblem(scene, md, reuse=args.reuse)
-    rf = ReducedFunctional(fp, targets)
-    out = _prepare_outdir(args.output)
+    rf = ReducedFunctional(fp, targets)  # checks the targets against their surfaces
     _say(f"{scene.name}: {fp.dofs} dofs, {rf.n_E} moduli and {rf.n_F} force components to "
          f"estimate on {comm.size} rank(s); {fp.treatment}")
-    res = estimate(rf, opts, outdir=out, resume=args.resume)
-    write_estimation(out, res, rf, extra={
-        "options": dataclasses.asdict(opts),
-        "targets": {name: t.source for name, t in targets.items()}})
+    with _run_lock(out):
+        res = estimate(rf, opts, outdir=out, resume=args.resume, overwrite=args.overwrite)
+        write_estimation(out, res, rf, extra={
+            "options": dataclasses.asdict(opts),
+            "targets": {name: t.source for name, t in targets.items()}})
     _say(f"{res.reason} after {res.iterations} iterations: Φ = {res.phi:.4e}, RMS surface "
          f"distance {res.rms_error:.4e}")
     for name, e in res.E.items():
-        _say(f"  E[{name}] = {e:.6g}  (E/E_ref = {res.E_ratio[name]:.6g})")
+        std = (res.lnE_std or {}).get(name)
+        _say(f"  E[{name}] = {e:.6g}  (E/E_ref = {res.E_ratio[name]:.6g})"
+             + (f"  ± {100 * std:.2g} % (1σ, linearized)" if std is not None else ""))
     _say(f"wrote {out / 'result.json'}, displacement.xdmf, convergence.png, history.jsonl")
+    if res.warnings:
+        for w in res.warnings:
+            _say(f"femreg: WARNING: {w}")
+        _say("femreg: the estimate is not trustworthy (result.json: \"trusted\": false); "
+             "exit status 3")
+        return 3
     return 0
+
+
+def _finite_value(text: str, what: str) -> float:
+    try:
+        return _finite(text)
+    except argparse.ArgumentTypeError as err:
+        raise FemregError(f"{what}: {err}") from None
 
 
 def cmd_table1(args: argparse.Namespace) -> int:
     from femreg_fenicsx.experiments import PAPER_TABLE1, table1  # noqa: PLC0415
-    from femreg_fenicsx.report import table1_markdown, table1_plot  # noqa: PLC0415
 
     opts = _options(args)
     _check_denoise(args)
@@ -272,14 +417,27 @@ def cmd_table1(args: argparse.Namespace) -> int:
         pairs = [(t, i) for t, i in zip(true_E, init_E) if t in wanted]
         true_E, init_E = [p[0] for p in pairs], [p[1] for p in pairs]
     smooth = _smooth_levels(args, other_mesh=bool(args.target_mesh_size))
-    out = _prepare_outdir(args.output)
+    if args.target_mesh_size is not None and not args.target_mesh_size > 0:
+        raise FemregError(f"--target-mesh-size = {args.target_mesh_size}, expected > 0")
+    out = _check_outdir(args.output, overwrite=args.overwrite)
     comm = MPI.COMM_WORLD
     _say(f"Table 1: two spheres, mesh size {args.mesh_size}, {comm.size} rank(s), "
          f"mode {opts.mode}, stopping {opts.stopping}")
-    rows = table1(comm, mesh_size=args.mesh_size, true_E=true_E, initial_E=init_E,
-                  options=opts, target_mesh_size=args.target_mesh_size, noise=args.noise,
-                  reuse=args.reuse, smooth=smooth, denoise=args.denoise_targets,
-                  seed=args.seed, outdir=out)
+    with _run_lock(out):
+        rows = table1(comm, mesh_size=args.mesh_size, true_E=true_E, initial_E=init_E,
+                      options=opts, target_mesh_size=args.target_mesh_size, noise=args.noise,
+                      reuse=args.reuse, smooth=smooth, denoise=args.denoise_targets,
+                      seed=args.seed, outdir=out, overwrite=args.overwrite)
+        _write_table1_report(out, args, opts, rows)
+    return 0
+
+
+def _write_table1_report(out: Path, args: argparse.Namespace, opts: Any,
+                         rows: list[dict[str, Any]]) -> None:
+    from femreg_fenicsx.experiments import PAPER_TABLE1  # noqa: PLC0415
+    from femreg_fenicsx.report import table1_markdown, table1_plot, write_text  # noqa: PLC0415
+
+    comm = MPI.COMM_WORLD
     text = (f"# Table 1 (mesh size {args.mesh_size}, {rows[0]['dofs']} dofs"
             + (f", targets from mesh size {args.target_mesh_size}" if args.target_mesh_size else "")
             + (f", noise {args.noise} (seed {args.seed})" if args.noise else "")
@@ -287,12 +445,10 @@ def cmd_table1(args: argparse.Namespace) -> int:
             + (f", polynomial force basis of degree {opts.force_degree}"
                if opts.force_basis == "polynomial" else "") + ")\n\n"
             + table1_markdown(rows, PAPER_TABLE1))
-    if comm.rank == 0:
-        (out / "table1.md").write_text(text)
+    write_text(out / "table1.md", text, comm)
     table1_plot(out / "table1.png", rows, PAPER_TABLE1, comm)
     _say(text)
     _say(f"wrote {out / 'table1.json'}, table1.md, table1.png")
-    return 0
 
 
 def _add_estimate_options(p: argparse.ArgumentParser) -> None:
@@ -310,13 +466,19 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                         "use on noisy targets, where nodal forces fit the noise)")
     p.add_argument("--force-degree", type=int, default=4, metavar="P",
                    help="degree of the polynomial force basis (default 4)")
-    p.add_argument("--noise-fraction", type=float, default=None, metavar="K",
+    p.add_argument("--noise-fraction", type=_finite, default=None, metavar="K",
                    help="for noisy targets: stop once the remaining steps are below K times "
                         "the uncertainty the residuals leave (e.g. 0.1; default 0, and 0.1 for "
                         "table1 --noise)")
-    p.add_argument("--denoise-targets", type=float, default=0.0, metavar="RADIUS",
+    p.add_argument("--denoise-targets", type=_finite, default=0.0, metavar="RADIUS",
                    help="denoise targets by local quadric fits over this radius (a length; "
                         "about 1.5x the mesh size) before any PN smoothing")
+
+
+def _add_overwrite(p: argparse.ArgumentParser,
+                   text: str = "replace the results of an earlier run in the output directory "
+                               "(refused without it)") -> None:
+    p.add_argument("--overwrite", action="store_true", help=text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -329,29 +491,32 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("forward", help="forward solve of a scene")
     f.add_argument("scene", help="scene TOML file")
     f.add_argument("-o", "--output", required=True, help="output directory")
-    f.add_argument("--pressure", type=float, help="uniform pressure on the force boundaries (default 1)")
-    f.add_argument("--inward", type=float,
+    f.add_argument("--pressure", type=_finite, help="uniform pressure on the force boundaries (default 1)")
+    f.add_argument("--inward", type=_finite,
                    help="prescribe an inward radial displacement of this magnitude on the force boundaries")
-    f.add_argument("--center", type=float, nargs=3, default=[0.0, 0.0, 0.0],
+    f.add_argument("--center", type=_finite, nargs=3, default=[0.0, 0.0, 0.0],
                    help="centre of the radial displacement")
     f.add_argument("--solver", default="mumps", choices=["mumps", "cg-gamg"])
+    _add_overwrite(f)
     f.set_defaults(func=cmd_forward)
 
     m = sub.add_parser("mesh", help="write a builder scene's mesh to .msh")
     m.add_argument("scene")
     m.add_argument("-o", "--output", required=True)
+    _add_overwrite(m, "replace an existing .msh file")
     m.set_defaults(func=cmd_mesh)
 
     d = sub.add_parser("demo", help="two-sphere forward solves against the analytic solution")
     d.add_argument("-o", "--output", default="out/demo")
-    d.add_argument("--mesh-size", type=float, default=0.4)
+    d.add_argument("--mesh-size", type=_finite, default=0.4)
+    _add_overwrite(d)
     d.set_defaults(func=cmd_demo)
     e = sub.add_parser("estimate", help="estimate E and nodal forces of a scene")
     e.add_argument("scene", help="scene TOML file")
     e.add_argument("-o", "--output", required=True, help="output directory")
     e.add_argument("--target", action="append", metavar="NAME=FILE",
                    help="target surface file (STL/PLY/OBJ/VTK) of a moving surface")
-    e.add_argument("--synthetic-inward", type=float, metavar="D",
+    e.add_argument("--synthetic-inward", type=_finite, metavar="D",
                    help="make targets by an inward displacement D on the force boundaries")
     e.add_argument("--true-E", action="append", metavar="NAME=VALUE",
                    help="true E of a subdomain for synthetic targets")
@@ -360,13 +525,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refine targets onto PN-triangle patches, removing their facet bias "
                         "(default 2 with --denoise-targets, else 0)")
     _add_estimate_options(e)
+    _add_overwrite(e)
     e.set_defaults(func=cmd_estimate)
 
     t = sub.add_parser("table1", help="the paper's Table 1 on the two-sphere scene")
     t.add_argument("-o", "--output", default="out/table1")
-    t.add_argument("--mesh-size", type=float, default=0.5)
-    t.add_argument("--target-mesh-size", type=float, help="targets from another (finer) mesh")
-    t.add_argument("--noise", type=float, default=0.0,
+    t.add_argument("--mesh-size", type=_finite, default=0.5)
+    t.add_argument("--target-mesh-size", type=_finite, help="targets from another (finer) mesh")
+    t.add_argument("--noise", type=_finite, default=0.0,
                    help="standard deviation of Gaussian noise on every target vertex (the "
                         "goal's 1 %% of the outer radius: 0.0375)")
     t.add_argument("--seed", type=int, default=0,
@@ -377,6 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--with-1000", action="store_true", help="add the case true E = 1000")
     t.add_argument("--cases", help="only these true E values, comma separated (e.g. 50,450)")
     _add_estimate_options(t)
+    _add_overwrite(t)
     t.set_defaults(func=cmd_table1)
     return p
 
@@ -391,11 +558,27 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     _setup_logging(args.verbose)
+    comm = MPI.COMM_WORLD
     try:
         return int(args.func(args))
-    except FemregError as err:
+    except FemregError as err:  # raised on every rank (femreg_fenicsx.collective)
         _say(f"femreg: error: {err}")
         return 2
+    except KeyboardInterrupt:
+        _say("femreg: interrupted (finished iterations are in the output directory's "
+             "history.jsonl and state.npz: --resume continues)")
+        return 130
+    except Exception:
+        if comm.size == 1:
+            raise
+        # an unexpected error on some ranks only would leave the others waiting forever
+        import traceback  # noqa: PLC0415
+
+        sys.stderr.write(f"femreg: internal error on rank {comm.rank}:\n"
+                         f"{traceback.format_exc()}")
+        sys.stderr.flush()
+        comm.Abort(3)
+        return 3
 
 
 if __name__ == "__main__":

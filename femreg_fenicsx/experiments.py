@@ -92,9 +92,11 @@ def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, 
 def table1_case(meshdata: MeshData, *, true_E: float, initial_E: float, mesh_size: float,
                 options: EstimateOptions | None = None, target_meshdata: MeshData | None = None,
                 noise: float = 0.0, outdir: Path | None = None, reuse: str = "krylov",
-                E_outer: float = 10.0, smooth: int = 0, denoise: float = 0.0, seed: int = 0
+                E_outer: float = 10.0, smooth: int = 0, denoise: float = 0.0, seed: int = 0,
+                overwrite: bool = False
                 ) -> tuple[dict[str, Any], EstimationResult, ReducedFunctional]:
-    """One column of Table 1: recover the inner E from targets made with ``true_E``."""
+    """One column of Table 1: recover the inner E from targets made with ``true_E``
+    (``overwrite``: replace an earlier run's history in ``outdir``)."""
     t0 = time.perf_counter()
     scene = two_spheres_scene(E_inner=initial_E, E_outer=E_outer, mesh_size=mesh_size)
     targets = synthetic_targets(scene, target_meshdata or meshdata,
@@ -102,12 +104,13 @@ def table1_case(meshdata: MeshData, *, true_E: float, initial_E: float, mesh_siz
                                 seed=seed, denoise=denoise, smooth=smooth)
     fp = ForwardProblem(scene, meshdata, reuse=reuse)
     rf = ReducedFunctional(fp, targets)
-    res = estimate(rf, options, outdir=outdir)
+    res = estimate(rf, options, outdir=outdir, overwrite=overwrite)
     rec = {"true_E": true_E, "initial_E": initial_E, "recovered_E": res.E["inner"],
            "rel_error": (res.E["inner"] - true_E) / true_E, "iterations": res.iterations,
            "phi": res.phi, "rms_error": res.rms_error, "reason": res.reason,
            "seconds": time.perf_counter() - t0, "factorizations": fp.stats.factorizations,
-           "factorize_s": fp.stats.factorize_s, "dofs": fp.dofs}
+           "factorize_s": fp.stats.factorize_s, "dofs": fp.dofs,
+           "lnE_std": (res.lnE_std or {}).get("inner"), "warnings": res.warnings}
     return rec, res, rf
 
 
@@ -117,8 +120,9 @@ def table1(comm: MPI.Comm, *, mesh_size: float = 0.5,
            options: EstimateOptions | None = None, target_mesh_size: float | None = None,
            noise: float = 0.0, reuse: str = "krylov", smooth: int = 0,
            denoise: float = 0.0, seed: int = 0,
-           outdir: Path | None = None) -> list[dict[str, Any]]:
-    """The paper's Table 1 on our solver. Writes ``table1.json`` as each case finishes.
+           outdir: Path | None = None, overwrite: bool = False) -> list[dict[str, Any]]:
+    """The paper's Table 1 on our solver. Writes ``table1.json`` as each case finishes
+    (``overwrite``: replace an earlier run's case histories in ``outdir``).
 
     Case k's noise (if any) is drawn with seed ``seed + k``: independent realizations."""
     from femreg_fenicsx.report import write_json  # noqa: PLC0415
@@ -134,7 +138,7 @@ def table1(comm: MPI.Comm, *, mesh_size: float = 0.5,
                                    mesh_size=mesh_size, options=options,
                                    target_meshdata=md_t, noise=noise, outdir=case_dir,
                                    reuse=reuse, smooth=smooth, denoise=denoise,
-                                   seed=seed + k)
+                                   seed=seed + k, overwrite=overwrite)
         rows.append(rec)
         log.info("true E %g: recovered %.4f (%+.3f %%) in %d iterations, %.1f s", Et,
                  rec["recovered_E"], 100 * rec["rel_error"], rec["iterations"], rec["seconds"])

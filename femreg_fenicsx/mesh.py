@@ -22,10 +22,12 @@ import gmsh
 import numpy as np
 
 from femreg_fenicsx import compat
-from femreg_fenicsx.exceptions import SceneError
+from femreg_fenicsx.collective import collective
+from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
 
-__all__ = ["BUILDERS", "MeshData", "build", "cached_msh", "check_tags", "for_scene", "layered_box_scene",
+__all__ = ["BUILDERS", "MeshData", "build", "cached_msh", "check_gmsh_model", "check_tags",
+           "for_scene", "layered_box_scene",
            "load", "two_spheres", "two_spheres_scene", "write_msh"]
 
 log = logging.getLogger(__name__)
@@ -140,22 +142,79 @@ def build(builder: str, comm: MPI.Comm, *, msh_file: Path | str | None = None,
     """
     if builder not in BUILDERS:
         raise SceneError(f"unknown mesh builder {builder!r}, expected one of {sorted(BUILDERS)}")
-    err: str | None = None
-    if comm.rank == 0:
-        _gmsh_start()
-        gmsh.model.add(builder)
-        try:
-            BUILDERS[builder](**params)
-            if msh_file is not None:
-                _write_current(msh_file)
-        except (SceneError, TypeError) as e:
-            err = str(e)
-    err = comm.bcast(err, root=0)
-    if err is not None:
-        if comm.rank == 0:
-            gmsh.finalize()
-        raise SceneError(f"mesh builder {builder!r}: {err}")
+    try:
+        with collective(comm, f"mesh builder {builder!r}"):
+            if comm.rank == 0:
+                _gmsh_start()
+                gmsh.model.add(builder)
+                try:
+                    BUILDERS[builder](**params)
+                except TypeError as e:  # unknown or missing builder parameters
+                    raise SceneError(f"mesh builder {builder!r}: {e}") from None
+                check_gmsh_model(f"mesh builder {builder!r}")
+                if msh_file is not None:
+                    _write_current(msh_file)
+    except FemregError:
+        _gmsh_stop(comm)
+        raise
     return _distribute(comm)
+
+
+def _gmsh_stop(comm: MPI.Comm) -> None:
+    if comm.rank == 0:
+        _gmsh_finalize()
+
+
+def check_gmsh_model(where: str) -> None:
+    """Refuse the current gmsh model (rank 0) unless DOLFINx can take all of it: linear
+    tetrahedra only, every volume in exactly one physical volume, at least one physical
+    volume, and every physical surface made of faces of those tetrahedra. (DOLFINx keeps only
+    the cells of physical volumes, so a mesh written with Mesh.SaveAll would otherwise be
+    solved on its tagged part alone, and DOLFINx 0.5.2's reader crashes on some untagged
+    volumes.) Not collective: call it on rank 0 inside :func:`collective`."""
+    vols = gmsh.model.getEntities(3)
+    if not vols:
+        raise SceneError(f"{where}: no volume (3D) mesh")
+    groups3 = gmsh.model.getPhysicalGroups(3)
+    if not groups3:
+        raise SceneError(f"{where}: no physical volume groups: the subdomains must be gmsh "
+                         "physical groups of dimension 3 (their tags are the scene's cell tags)")
+    member: dict[int, list[int]] = {tag: [] for _, tag in vols}
+    for _, g in groups3:
+        for ent in gmsh.model.getEntitiesForPhysicalGroup(3, g):
+            member[int(ent)].append(int(g))
+    untagged = sorted(t for t, gs in member.items() if not gs)
+    if untagged:
+        raise SceneError(f"{where}: volume(s) {untagged} are in no physical volume group (e.g. "
+                         "a mesh written with Mesh.SaveAll=1); tag every volume as a subdomain")
+    multi = {t: gs for t, gs in member.items() if len(gs) > 1}
+    if multi:
+        raise SceneError(f"{where}: volume(s) in more than one physical volume group "
+                         f"{dict(sorted(multi.items()))}; each cell must be in one subdomain")
+    faces: set[tuple[int, ...]] = set()
+    for _, tag in vols:
+        types, _, nodes = gmsh.model.mesh.getElements(3, tag)
+        for etype, enodes in zip(types, nodes):
+            if int(etype) != 4:
+                name = gmsh.model.mesh.getElementProperties(int(etype))[0]
+                raise SceneError(f"{where}: volume {tag} has {name} elements; expected linear "
+                                 "tetrahedra only")
+            T = np.asarray(enodes, dtype=np.int64).reshape(-1, 4)
+            for a, b, c in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
+                faces.update(map(tuple, np.sort(T[:, [a, b, c]], axis=1).tolist()))
+    for _, g in gmsh.model.getPhysicalGroups(2):
+        name = gmsh.model.getPhysicalName(2, g) or str(g)
+        for ent in gmsh.model.getEntitiesForPhysicalGroup(2, g):
+            types, _, nodes = gmsh.model.mesh.getElements(2, int(ent))
+            for etype, enodes in zip(types, nodes):
+                if int(etype) != 2:
+                    raise SceneError(f"{where}: physical surface {name!r} has elements of type "
+                                     f"{int(etype)}; expected linear triangles")
+                Tri = np.sort(np.asarray(enodes, dtype=np.int64).reshape(-1, 3), axis=1)
+                off = sum(1 for t in map(tuple, Tri.tolist()) if t not in faces)
+                if off:
+                    raise SceneError(f"{where}: physical surface {name!r} has {off} triangle(s) "
+                                     "that are no face of the volume mesh")
 
 
 def _distribute(comm: MPI.Comm) -> MeshData:
@@ -164,7 +223,7 @@ def _distribute(comm: MPI.Comm) -> MeshData:
         msh, ct, ft = compat.gmsh_model_to_mesh(gmsh.model if comm.rank == 0 else None, comm, 0)
     finally:
         if comm.rank == 0:
-            gmsh.finalize()
+            _gmsh_finalize()
     return MeshData(msh, ct, ft)
 
 
@@ -175,22 +234,45 @@ def _write_current(path: Path | str) -> None:
     gmsh.write(str(path))
 
 
+_gmsh_on = False  # whether this process initialized gmsh (gmsh 4.8 has no isInitialized)
+
+
 def _gmsh_start() -> None:
-    if not getattr(gmsh, "isInitialized", lambda: False)():
+    global _gmsh_on
+    if not _gmsh_on:
         gmsh.initialize()
+        _gmsh_on = True
     gmsh.option.setNumber("General.Terminal", 0)
 
 
+def _gmsh_finalize() -> None:
+    global _gmsh_on
+    if _gmsh_on:
+        gmsh.finalize()
+        _gmsh_on = False
+
+
 def load(path: Path | str, comm: MPI.Comm) -> MeshData:
-    """Read a gmsh ``.msh`` file (on rank 0) with its physical groups as tags. Collective."""
+    """Read a gmsh ``.msh`` file (on rank 0) with its physical groups as tags, after checking
+    that DOLFINx can take all of it (:func:`check_gmsh_model`). Collective."""
     path = Path(path)
-    ok = comm.bcast(path.is_file() if comm.rank == 0 else None, root=0)
-    if not ok:
-        raise SceneError(f"mesh file {str(path)!r} does not exist")
-    if comm.rank == 0:
-        _gmsh_start()
-        gmsh.model.add("from_file")
-        gmsh.merge(str(path))
+    where = f"mesh file {str(path)!r}"
+    try:
+        with collective(comm, where):
+            if comm.rank == 0:
+                if not path.is_file():
+                    raise SceneError(f"{where} does not exist" if not path.exists()
+                                     else f"{where} is not a file")
+                _gmsh_start()
+                gmsh.model.add("from_file")
+                try:
+                    gmsh.merge(str(path))
+                except Exception as err:  # gmsh raises a bare Exception
+                    raise SceneError(f"{where}: gmsh cannot read it: {err}") from None
+                check_gmsh_model(where)
+    except FemregError:
+        _gmsh_stop(comm)
+        raise
     return _distribute(comm)
 
 
@@ -203,7 +285,7 @@ def write_msh(builder: str, path: Path | str, **params: Any) -> Path:
         BUILDERS[builder](**params)
         _write_current(path)
     finally:
-        gmsh.finalize()
+        _gmsh_finalize()
     return path
 
 
@@ -299,9 +381,9 @@ def cached_msh(builder: str, directory: Path | str | None = None, **params: Any)
     directory = Path(directory or tempfile.gettempdir()) / "femreg_meshes"
     key = "_".join(f"{k}{params[k]}" for k in sorted(params))
     path = directory / f"{builder}_{key}.msh"
-    if comm.rank == 0 and not path.is_file():
-        tmp = path.with_suffix(f".{MPI.Get_processor_name()}.tmp.msh")
-        write_msh(builder, tmp, **params)
-        tmp.replace(path)
-    comm.Barrier()
+    with collective(comm, f"writing {str(path)!r}"):
+        if comm.rank == 0 and not path.is_file():
+            tmp = path.with_suffix(f".{MPI.Get_processor_name()}.tmp.msh")
+            write_msh(builder, tmp, **params)
+            tmp.replace(path)
     return path

@@ -28,10 +28,9 @@ from scipy.spatial import cKDTree
 
 from femreg_fenicsx.exceptions import TargetError
 
-__all__ = ["DistanceMap", "TargetSurface", "check_targets", "closest_point_backend",
-           "closest_points", "jet_denoise", "point_triangle_closest", "residual_jacobian",
-           "residuals",
-           "sphere_target", "target_from_displacement"]
+__all__ = ["DistanceMap", "TargetSurface", "check_target_placement", "check_targets",
+           "closest_point_backend", "closest_points", "jet_denoise", "point_triangle_closest",
+           "residual_jacobian", "residuals", "sphere_target", "target_from_displacement"]
 
 log = logging.getLogger(__name__)
 
@@ -572,3 +571,76 @@ def check_targets(surface_names: Sequence[str],
     missing = sorted(set(surface_names) - set(targets))
     if missing:
         raise TargetError(f"moving surfaces {missing} have no target")
+
+
+def _is_closed(F: np.ndarray) -> bool:
+    """Whether every edge of the triangles is shared by exactly two of them."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(E, axis=0, return_counts=True)
+    return bool(np.all(counts == 2))
+
+
+def _area(V: np.ndarray, F: np.ndarray) -> float:
+    return float(0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]),
+                                      axis=1).sum())
+
+
+#: a target's area may differ from its moving surface's by at most this factor
+AREA_RATIO_LIMIT = 4.0
+#: the RMS distance of a moving surface to its target may be at most this fraction of the
+#: surface's size (bounding-box diagonal)
+DISTANCE_LIMIT = 0.5
+
+
+def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                           targets: Mapping[str, TargetSurface | DistanceMap]) -> None:
+    """Refuse targets that cannot be the deformed moving surfaces they are matched with, with
+    the numbers that show it: an area more than ``AREA_RATIO_LIMIT`` times larger or smaller
+    (wrong units: cm against mm is 100×; closed surfaces only), an RMS distance from the
+    surface's vertices larger than ``DISTANCE_LIMIT`` of the surface's size (bounding-box
+    diagonal: another coordinate frame or unit, another surface's target), or two surfaces
+    each at least twice as close to the other's target as to their own (swapped names).
+    Not every swap shows: on two concentric spheres the swapped targets are a deformation
+    the model can produce (the outer surface pushed onto the inner's target).
+    Not collective (global arrays): the same answer on every rank.
+
+    Args:
+        surfaces: Moving-surface name → (vertex coordinates, triangles), global.
+        targets: Name → target (distance maps are not checked).
+    """
+    exact = {n: t for n, t in targets.items() if isinstance(t, TargetSurface) and n in surfaces}
+    rms: dict[tuple[str, str], float] = {}
+
+    def dist(s: str, t: str) -> float:
+        if (s, t) not in rms:
+            X = surfaces[s][0]
+            rms[s, t] = float(np.sqrt(np.mean(np.sum((X - closest_points(X, exact[t])[0]) ** 2,
+                                                     axis=1))))
+        return rms[s, t]
+
+    for name, t in exact.items():
+        X, T = surfaces[name]
+        a_s, a_t = _area(X, T), _area(t.vertices, t.triangles)
+        ratio = a_t / a_s if a_s > 0 else np.inf
+        # areas compare only when both are closed (an open face's target may be cut larger)
+        if t.closed and _is_closed(T) and not (1 / AREA_RATIO_LIMIT <= ratio <= AREA_RATIO_LIMIT):
+            raise TargetError(
+                f"target {name!r}: its area {a_t:.4g} is {ratio:.3g} times that of the moving "
+                f"surface {name!r} ({a_s:.4g}); expected within 1/{AREA_RATIO_LIMIT:g} … "
+                f"{AREA_RATIO_LIMIT:g} (wrong units? a factor 10 in length is 100 in area)")
+        size = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
+        if dist(name, name) > DISTANCE_LIMIT * size:
+            raise TargetError(
+                f"target {name!r}: the moving surface {name!r} is {dist(name, name):.4g} (RMS) "
+                f"from it, and {size:.4g} across (bounding-box diagonal); expected at most "
+                f"{DISTANCE_LIMIT:g} × its size (another coordinate frame or unit, or another "
+                "surface's target?)")
+    names = sorted(exact)
+    for i, s_ in enumerate(names):
+        for t in names[i + 1:]:
+            if dist(s_, t) < 0.5 * dist(s_, s_) and dist(t, s_) < 0.5 * dist(t, t):
+                raise TargetError(
+                    f"targets {s_!r} and {t!r} look swapped: surface {s_!r} is "
+                    f"{dist(s_, t):.4g} (RMS) from target {t!r} but {dist(s_, s_):.4g} from its "
+                    f"own, and {t!r} is {dist(t, s_):.4g} from {s_!r}'s but {dist(t, t):.4g} "
+                    "from its own")

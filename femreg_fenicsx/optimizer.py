@@ -45,9 +45,11 @@ from __future__ import annotations
 from mpi4py import MPI
 
 import dataclasses
+import hashlib
 import json
 import logging
 import math
+import numbers
 import os
 import time
 from collections.abc import Callable
@@ -57,12 +59,14 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
+from femreg_fenicsx.collective import collective, on_rank0
 from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.forward import DirichletToNeumann
 from femreg_fenicsx.misfit import residuals
 from femreg_fenicsx.reduced import ProfiledLnE, ReducedFunctional
 
-__all__ = ["EstimateOptions", "EstimationResult", "estimate", "initial_forces"]
+__all__ = ["EstimateOptions", "EstimationResult", "estimate", "initial_forces",
+           "trust_warnings"]
 
 log = logging.getLogger(__name__)
 
@@ -111,22 +115,35 @@ class EstimateOptions:
                              "rule sees gradient components outside the basis), got mode = "
                              f"{self.mode!r}, force_variables = {self.force_variables!r}, "
                              f"stopping = {self.stopping!r}")
-        if not isinstance(self.force_degree, int) or self.force_degree < 0:
+        if isinstance(self.force_degree, bool) or not isinstance(self.force_degree, numbers.Integral) \
+                or self.force_degree < 0:
             raise SceneError(f"force_degree = {self.force_degree!r}, expected an integer >= 0")
+        self.force_degree = int(self.force_degree)
         if self.initial_forces not in ("dirichlet", "zero"):
             raise SceneError(f"initial_forces = {self.initial_forces!r}, expected 'dirichlet' or 'zero'")
-        if not (isinstance(self.noise_fraction, int | float) and self.noise_fraction >= 0
+        if not (_is_real(self.noise_fraction) and self.noise_fraction >= 0
                 and math.isfinite(self.noise_fraction)):
             raise SceneError(f"noise_fraction = {self.noise_fraction!r}, expected a number >= 0")
+        self.noise_fraction = float(self.noise_fraction)
         for name in ("block_iterations", "max_iterations", "maxcor"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
                 raise SceneError(f"{name} = {v!r}, expected a positive integer")
+            setattr(self, name, int(v))
         for name in ("e_gradient_tol", "f_gradient_tol", "lnE_step_tol", "f_step_tol",
                      "E_min_ratio"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and v > 0 and math.isfinite(v)):
+            if not (_is_real(v) and v > 0 and math.isfinite(v)):
                 raise SceneError(f"{name} = {v!r}, expected a positive number")
+            setattr(self, name, float(v))
+        if not isinstance(self.two_trial, bool | np.bool_):
+            raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
+        self.two_trial = bool(self.two_trial)
+
+
+def _is_real(v: Any) -> bool:
+    """A real number, numpy scalars included, not a bool."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
 
 
 @dataclasses.dataclass
@@ -146,10 +163,18 @@ class EstimationResult:
     #: linearized standard deviation of ln E per free subdomain, the forces profiled out,
     #: for residuals of the final RMS distance (a force basis only; None with nodal forces)
     lnE_std: dict[str, float] | None = None
+    #: why the estimate is not trustworthy (empty: none found); see :func:`trust_warnings`
+    warnings: list[str] = dataclasses.field(default_factory=list)
+
+    @property
+    def trusted(self) -> bool:
+        """No warning: converged, E off its bounds, the targets reached, E determined."""
+        return not self.warnings
 
     def as_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d.pop("x")
+        d["trusted"] = self.trusted
         return d
 
 
@@ -184,40 +209,98 @@ def initial_forces(rf: ReducedFunctional, E: np.ndarray | None = None) -> np.nda
 
 # --- history on disk --------------------------------------------------------------------------
 
-class _Recorder:
-    """History in memory, appended to ``history.jsonl`` and checkpointed to ``state.npz``."""
+_STATE_KEYS = ("x", "iteration", "trial", "elapsed", "trials")
 
-    def __init__(self, outdir: Path | None, comm: MPI.Comm, resume: bool) -> None:
+
+class _Recorder:
+    """History in memory, appended to ``history.jsonl`` and checkpointed to ``state.npz``.
+
+    Every file step runs on rank 0 inside :func:`collective`, so a failure there (an
+    unwritable directory, a full disk, a corrupt checkpoint) is raised on every rank. A new
+    run refuses a directory holding another run's history or checkpoint unless
+    ``overwrite``; a resumed one refuses a checkpoint of another problem (its
+    ``fingerprint``: scene, mesh, targets and options).
+    """
+
+    def __init__(self, outdir: Path | None, comm: MPI.Comm, resume: bool, *,
+                 overwrite: bool = False, fingerprint: dict[str, Any] | None = None) -> None:
         self.outdir = outdir
         self.comm = comm
         self.records: list[dict[str, Any]] = []
         self.state: dict[str, Any] | None = None
+        self.fingerprint = fingerprint or {}
         if outdir is None:
             return
         self.hist_path = outdir / "history.jsonl"
         self.state_path = outdir / "state.npz"
         if resume:
-            ok = comm.bcast(self.state_path.is_file() if comm.rank == 0 else None, root=0)
-            if not ok:
-                raise FemregError(f"--resume: no checkpoint {str(self.state_path)!r}")
-            if comm.rank == 0:
-                with np.load(self.state_path, allow_pickle=False) as z:
-                    state = {k: z[k] for k in z.files}
-                lines = self.hist_path.read_text().splitlines() if self.hist_path.is_file() else []
-                records = [json.loads(line) for line in lines if line.strip()]
-            else:
-                state, records = None, None
-            self.state = comm.bcast(state, root=0)
+            self.state, records = on_rank0(comm, f"--resume from {str(outdir)!r}", self._read)
             n = int(self.state["iteration"])
-            self.records = [r for r in comm.bcast(records, root=0) if r["iteration"] <= n]
-            if comm.rank == 0:  # drop records written after the last checkpoint
-                self._rewrite()
-        elif comm.rank == 0:
-            outdir.mkdir(parents=True, exist_ok=True)
-            self.hist_path.write_text("")
-            if self.state_path.exists():
-                self.state_path.unlink()
-        comm.Barrier()
+            self.records = [r for r in records if r["iteration"] <= n]
+            with collective(comm, f"writing {str(self.hist_path)!r}"):
+                if comm.rank == 0:  # drop records written after the last checkpoint
+                    self._rewrite()
+        else:
+            with collective(comm, f"output directory {str(outdir)!r}"):
+                if comm.rank == 0:
+                    self._fresh(overwrite)
+
+    def _fresh(self, overwrite: bool) -> None:
+        found = [p.name for p in (self.hist_path, self.state_path) if p.exists()]
+        if found and not overwrite:
+            raise FemregError(f"output directory {str(self.outdir)!r} holds an earlier run "
+                              f"({', '.join(found)}): pass overwrite=True (--overwrite) to "
+                              "replace it or resume=True (--resume) to continue it")
+        self.outdir.mkdir(parents=True, exist_ok=True)
+        self.hist_path.write_text("")
+        self.state_path.unlink(missing_ok=True)
+
+    def _read(self) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+        where = f"--resume: checkpoint {str(self.state_path)!r}"
+        if not self.state_path.is_file():
+            raise FemregError(f"{where} does not exist" if not self.state_path.exists()
+                              else f"{where} is not a file")
+        try:
+            with np.load(self.state_path, allow_pickle=False) as z:
+                state = {k: z[k] for k in z.files}
+        except Exception as err:  # noqa: BLE001  (numpy/zipfile raise many types)
+            raise FemregError(f"{where} cannot be read ({type(err).__name__}: {err}); it "
+                              "cannot be resumed: start anew with --overwrite") from None
+        missing = [k for k in _STATE_KEYS if k not in state]
+        if missing:
+            raise FemregError(f"{where} lacks {missing}: not a femreg checkpoint, or a "
+                              "damaged one; start anew with --overwrite")
+        stored = json.loads(str(state["fingerprint"])) if "fingerprint" in state else None
+        if stored is None:
+            log.warning("%s has no fingerprint (an older femreg): cannot check that it "
+                        "belongs to this problem", where)
+        elif self.fingerprint:
+            differ = sorted(k for k in set(stored) | set(self.fingerprint)
+                            if not _same(stored.get(k), self.fingerprint.get(k)))
+            if differ:
+                raise FemregError(f"{where} belongs to another problem: its {', '.join(differ)} "
+                                  "differ from this run's; resume with the same scene, mesh, "
+                                  "targets and options, or start anew with --overwrite")
+        return state, self._read_history()
+
+    def _read_history(self) -> list[dict[str, Any]]:
+        if not self.hist_path.is_file():
+            return []
+        lines = self.hist_path.read_text().splitlines()
+        records = []
+        for k, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                if k == len(lines) - 1:  # a run killed while writing its last line
+                    log.warning("%s: dropping its cut last line", self.hist_path)
+                    continue
+                raise FemregError(f"--resume: {str(self.hist_path)!r} line {k + 1} is not "
+                                  "JSON; the history is damaged (start anew with "
+                                  "--overwrite)") from None
+        return records
 
     def _rewrite(self) -> None:
         tmp = self.hist_path.with_suffix(".jsonl.tmp")
@@ -226,15 +309,81 @@ class _Recorder:
 
     def add(self, record: dict[str, Any], x: np.ndarray, extra: dict[str, Any]) -> None:
         self.records.append(record)
-        if self.outdir is None or self.comm.rank != 0:
+        if self.outdir is None:
             return
+        with collective(self.comm, f"writing the checkpoint in {str(self.outdir)!r}"):
+            if self.comm.rank == 0:
+                self._write(record, x, extra)
+
+    def _write(self, record: dict[str, Any], x: np.ndarray, extra: dict[str, Any]) -> None:
         with open(self.hist_path, "a") as f:
             f.write(json.dumps(record) + "\n")
             f.flush()
             os.fsync(f.fileno())
         tmp = self.outdir / f".state.{os.getpid()}.npz"
-        np.savez(tmp, x=x, iteration=record["iteration"], **extra)
-        tmp.replace(self.state_path)
+        try:
+            np.savez(tmp, x=x, iteration=record["iteration"],
+                     fingerprint=json.dumps(self.fingerprint), **extra)
+            tmp.replace(self.state_path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+
+def _fingerprint(rf: ReducedFunctional, opts: EstimateOptions) -> dict[str, Any]:
+    """What defines an estimation problem, to refuse resuming another one: digests of the
+    scene and the options (all but ``max_iterations``, which a resumed run may raise), and
+    for the mesh and each target their counts, a digest of their connectivity and the
+    moments of their points in units of the scene's size (compared to 1e-7: the same
+    problem read or computed again, e.g. on other ranks or with threaded BLAS, differs in
+    the last digits). The same on every rank."""
+
+    def digest(*parts: Any) -> str:
+        h = hashlib.sha256()
+        for p in parts:
+            h.update(np.ascontiguousarray(p).tobytes() if isinstance(p, np.ndarray)
+                     else repr(p).encode())
+        return h.hexdigest()[:16]
+
+    fp = rf.fp
+    X = np.concatenate([nodes.coords for nodes in fp.surfaces.values()])
+    unit = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0))) or 1.0
+
+    def moments(P: np.ndarray) -> list[float]:
+        P = np.asarray(P, dtype=float) / unit
+        c = P.mean(axis=0)
+        Q = P - c
+        return [*c, *(Q.T @ Q / len(P))[np.triu_indices(3)], *P.min(axis=0), *P.max(axis=0)]
+
+    targets: dict[str, Any] = {}
+    for name in sorted(rf.targets):
+        t = rf.targets[name]
+        if hasattr(t, "vertices"):
+            T = np.sort(np.asarray(t.triangles), axis=1)  # any triangle order, any rotation
+            targets[name] = [len(t.vertices), digest(T[np.lexsort(T.T[::-1])]),
+                             *moments(t.vertices)]
+        else:  # a distance map
+            targets[name] = [list(np.shape(t.values)), *moments(np.reshape(t.values, (-1, 3)))]
+    options = {k: v for k, v in dataclasses.asdict(opts).items() if k != "max_iterations"}
+    scene = fp.scene
+    return {
+        "scene": digest(scene.name, [dataclasses.asdict(sd) for sd in scene.subdomains],
+                        [dataclasses.asdict(b) for b in scene.boundaries]),
+        "options": digest(sorted(options.items())),
+        "mesh": [fp.dofs, *(fp.surfaces[n].size for n in sorted(fp.surfaces)),
+                 fp.forces.coords.shape[0], *moments(X), *moments(fp.forces.coords)],
+        "targets": targets,
+    }
+
+
+def _same(a: Any, b: Any, tol: float = 1e-7) -> bool:
+    """Fingerprint parts equal: strings and integers exactly, floats to ``tol``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k], tol) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y, tol) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, int | float) and isinstance(b, int | float) and abs(a - b) <= tol
+    return a == b
 
 
 # --- scaled variables -------------------------------------------------------------------------
@@ -322,7 +471,7 @@ class _Variables:
 # --- the driver -------------------------------------------------------------------------------
 
 def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
-             outdir: Path | str | None = None, resume: bool = False,
+             outdir: Path | str | None = None, resume: bool = False, overwrite: bool = False,
              x0: np.ndarray | None = None,
              on_iteration: Callable[[dict[str, Any]], None] | None = None) -> EstimationResult:
     """Estimate E (free subdomains) and nodal forces by minimizing Φ. Collective.
@@ -331,7 +480,10 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         rf: The reduced functional (forward problem + targets).
         options: Settings (defaults: joint mode, scaled stopping).
         outdir: Where history and checkpoints are written as the run goes.
-        resume: Continue from ``outdir``'s checkpoint.
+        resume: Continue from ``outdir``'s checkpoint (refused if it belongs to another
+            scene, mesh, target set or options).
+        overwrite: Replace the history and checkpoint of an earlier run in ``outdir``
+            (refused without it).
         x0: Initial controls (default: scene E and the paper's initial forces).
         on_iteration: Called with each iteration record (e.g. a progress display).
     """
@@ -340,7 +492,10 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     out = Path(outdir) if outdir is not None else None
     if resume and out is None:
         raise FemregError("estimate: resume=True needs the outdir of the run to resume")
-    rec = _Recorder(out, comm, resume)
+    if resume and overwrite:
+        raise FemregError("estimate: give at most one of resume and overwrite")
+    rec = _Recorder(out, comm, resume, overwrite=overwrite,
+                    fingerprint=_fingerprint(rf, opts) if out is not None else None)
     t_start = time.perf_counter()
     E_ref = rf.fp.scene.reference.E
     E_min = opts.E_min_ratio * E_ref
@@ -386,14 +541,66 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     lnE_std = None
     if prof is not None:
         lnE_std = {name: float(v) for name, v in zip(rf.E_names, prof.std(ev.rms))}
+    warnings = trust_warnings(rf, x, reason, ev.rms, E_min, lnE_std)
+    for w in warnings:
+        log.warning("not trustworthy: %s", w)
     return EstimationResult(
         E=E, E_ratio={k: v / E_ref for k, v in E.items()}, x=x, phi=ev.phi,
         rms_error=ev.rms, iterations=counter["it"], reason=reason, history=rec.records,
-        lnE_std=lnE_std,
+        lnE_std=lnE_std, warnings=warnings,
         timings={"total_s": counter["elapsed0"] + time.perf_counter() - t_start,
                  **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,
                  "adjoint_solves": rf.n_adjoint},
         trials=trials)
+
+
+#: a relative standard deviation of E above this calls E practically unidentifiable
+UNIDENTIFIABLE_STD = 0.5
+#: E / E_ref beyond this (or below its inverse) is not a material the data determined
+E_RATIO_LIMIT = 1e6
+
+
+def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float,
+                   E_min: float, lnE_std: dict[str, float] | None = None) -> list[str]:
+    """Why an estimate at ``x`` is not to be trusted, each with the number that shows it:
+    it did not converge; an E sits at its lower bound or beyond ``E_RATIO_LIMIT`` from the
+    reference; the final RMS surface distance exceeds the moving surfaces' mean edge length
+    (the targets were not reached: wrong units, a wrong or swapped target, a load the
+    forces cannot produce); an E has a relative standard deviation above
+    ``UNIDENTIFIABLE_STD``. Collective (the same list on every rank)."""
+    out: list[str] = []
+    if reason != "converged":
+        out.append(f"the optimizer stopped on {reason!r}, not on the convergence test")
+    E_ref = rf.fp.scene.reference.E
+    for name, e in zip(rf.E_names, x[rf.E_slice]):
+        if e <= E_min * (1 + 1e-6):
+            out.append(f"E[{name}] = {e:.6g} is at its lower bound ({E_min:.3g} = "
+                       f"E_min_ratio × E_ref)")
+        elif not (1 / E_RATIO_LIMIT < e / E_ref < E_RATIO_LIMIT):
+            out.append(f"E[{name}] / E_ref = {e / E_ref:.3g} is beyond {E_RATIO_LIMIT:g}: "
+                       "the data do not determine it")
+    h = _mean_edge(rf)
+    if rms > h:
+        out.append(f"the final RMS surface distance {rms:.4g} exceeds the moving surfaces' "
+                   f"mean edge length {h:.4g}: the targets were not reached (wrong units or "
+                   "target, or a load the forces cannot produce?)")
+    for name, std in (lnE_std or {}).items():
+        if std > UNIDENTIFIABLE_STD:
+            out.append(f"E[{name}] is practically unidentifiable: relative standard deviation "
+                       f"{100 * std:.3g} % (> {100 * UNIDENTIFIABLE_STD:g} %)")
+    return out
+
+
+def _mean_edge(rf: ReducedFunctional) -> float:
+    """Mean edge length of the moving surfaces' triangles. Collective."""
+    total, count = 0.0, 0
+    for name, nodes in rf.fp.surfaces.items():
+        T = rf.fp.surface_triangles(name)
+        X = nodes.coords
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            total += float(np.linalg.norm(X[T[:, a]] - X[T[:, b]], axis=1).sum())
+            count += len(T)
+    return total / max(count, 1)
 
 
 def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:

@@ -39,11 +39,13 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from femreg_fenicsx.collective import collective
 from femreg_fenicsx.exceptions import SceneError
 from femreg_fenicsx.forward import ForwardProblem
 from femreg_fenicsx.misfit import (
     DistanceMap,
     TargetSurface,
+    check_target_placement,
     check_targets,
     residual_jacobian,
     residuals,
@@ -135,6 +137,8 @@ class ReducedFunctional:
                  targets: Mapping[str, TargetSurface | DistanceMap], *,
                  rigid_controls: str = "translations") -> None:
         check_targets(list(forward.surfaces), targets)
+        check_target_placement({name: (nodes.coords, forward.surface_triangles(name))
+                                for name, nodes in forward.surfaces.items()}, targets)
         self.fp = forward
         self.targets = dict(targets)
         subs = forward.scene.subdomains
@@ -310,7 +314,9 @@ class ReducedFunctional:
         n_vertices = 0
         for name, nodes in fp.surfaces.items():
             P = nodes.local_coords() + uarr[nodes.blocks]
-            d, gd = residuals(P, self.targets[name])
+            # a distance map refuses points outside its grid on the ranks that own them
+            with collective(fp.comm, f"the misfit of {name!r}"):
+                d, gd = residuals(P, self.targets[name])
             phi_s = fp.comm.allreduce(0.5 * float(np.sum(d * d)), op=MPI.SUM)
             surface_phi[name] = phi_s
             phi += phi_s

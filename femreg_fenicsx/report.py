@@ -15,7 +15,10 @@ import dolfinx
 import dolfinx.io
 import numpy as np
 
-__all__ = ["forward_demo", "markdown_table", "surface_summary", "write_displacement", "write_json"]
+from femreg_fenicsx.collective import collective
+
+__all__ = ["forward_demo", "markdown_table", "surface_summary", "write_displacement", "write_json",
+           "write_text"]
 
 
 def _jsonable(obj: Any) -> Any:
@@ -35,14 +38,32 @@ def _jsonable(obj: Any) -> Any:
 
 
 def write_json(path: Path | str, data: Mapping[str, Any], comm: MPI.Comm = MPI.COMM_WORLD) -> None:
-    """Write JSON atomically (temp file + rename) on rank 0. Collective (barrier)."""
+    """Write JSON atomically (temp file + rename) on rank 0; an error there (disk full, a
+    NaN, which is no JSON) is raised on every rank and leaves no file behind. Collective."""
     path = Path(path)
-    if comm.rank == 0:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(_jsonable(data), indent=2))
-        tmp.replace(path)
-    comm.Barrier()
+    with collective(comm, f"writing {str(path)!r}"):
+        if comm.rank == 0:
+            text = json.dumps(_jsonable(data), indent=2, allow_nan=False)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            try:
+                tmp.write_text(text)
+                tmp.replace(path)
+            finally:
+                tmp.unlink(missing_ok=True)
+
+
+def write_text(path: Path | str, text: str, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
+    """Write a text file atomically on rank 0 (errors raised on every rank). Collective."""
+    path = Path(path)
+    with collective(comm, f"writing {str(path)!r}"):
+        if comm.rank == 0:
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            try:
+                tmp.write_text(text)
+                tmp.replace(path)
+            finally:
+                tmp.unlink(missing_ok=True)
 
 
 def write_displacement(path: Path | str, u: dolfinx.fem.Function) -> None:
@@ -124,8 +145,7 @@ def forward_demo(comm: MPI.Comm, *, mesh_size: float = 0.4, out: Path | None = N
         write_json(Path(out) / "demo.json", {"mesh_size": mesh_size, "dofs": dofs,
                                              "ranks": comm.size, "cases": records,
                                              "timings": stats}, comm)
-        if comm.rank == 0:
-            (Path(out) / "demo.md").write_text(text)
+        write_text(Path(out) / "demo.md", text, comm)
     return text
 
 
@@ -142,9 +162,14 @@ def _pyplot():
 
 def convergence_plot(path: Path | str, history: list[dict[str, Any]],
                      comm: MPI.Comm = MPI.COMM_WORLD) -> None:
-    """Φ and |∇Φ| against iteration, and E against iteration (the paper's Fig. 6). Rank 0."""
-    if comm.rank != 0 or not history:
-        return
+    """Φ and |∇Φ| against iteration, and E against iteration (the paper's Fig. 6), drawn on
+    rank 0. Collective (an error there is raised on every rank)."""
+    with collective(comm, f"writing {str(path)!r}"):
+        if comm.rank == 0 and history:
+            _convergence_plot(path, history)
+
+
+def _convergence_plot(path: Path | str, history: list[dict[str, Any]]) -> None:
     plt = _pyplot()
     it = [r["iteration"] for r in history]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
@@ -174,17 +199,18 @@ def write_estimation(outdir: Path | str, res: Any, rf: Any, *, extra: Mapping[st
     fp = rf.fp
     data = {"scene": fp.scene.name, "E": res.E, "E_ratio": res.E_ratio,
             "reference": fp.scene.reference.name, "iterations": res.iterations,
-            "reason": res.reason, "phi": res.phi, "rms_error": res.rms_error,
+            "reason": res.reason, "trusted": res.trusted, "warnings": res.warnings,
+            "lnE_std": res.lnE_std, "phi": res.phi, "rms_error": res.rms_error,
             "history": res.history, "timings": res.timings, "trials": res.trials,
             "dofs": fp.dofs, "ranks": fp.comm.size, "dolfinx_version": compat.DOLFINX_VERSION,
             "treatment": fp.treatment, "control_layout": rf.layout(with_node_ids=False),
             "forces": {"node_ids": rf.force_node_ids, "values": res.x[rf.F_slice].reshape(-1, 3)},
             **(extra or {})}
-    write_json(outdir / "result.json", data, fp.comm)
     u = rf.displacement(res.x)
     write_displacement(outdir / "displacement.xdmf", fp.to_function(u))
     u.destroy()
     convergence_plot(outdir / "convergence.png", res.history, fp.comm)
+    write_json(outdir / "result.json", data, fp.comm)  # last: its presence means complete
 
 
 def table1_markdown(rows: list[dict[str, Any]], paper: Mapping[str, list[Any]] | None = None) -> str:
@@ -208,9 +234,15 @@ def table1_markdown(rows: list[dict[str, Any]], paper: Mapping[str, list[Any]] |
 
 def table1_plot(path: Path | str, rows: list[dict[str, Any]], paper: Mapping[str, list[Any]],
                 comm: MPI.Comm = MPI.COMM_WORLD) -> None:
-    """Relative error of recovered E against true E, ours and the paper's. Rank 0."""
-    if comm.rank != 0:
-        return
+    """Relative error of recovered E against true E, ours and the paper's, drawn on rank 0.
+    Collective (an error there is raised on every rank)."""
+    with collective(comm, f"writing {str(path)!r}"):
+        if comm.rank == 0:
+            _table1_plot(path, rows, paper)
+
+
+def _table1_plot(path: Path | str, rows: list[dict[str, Any]],
+                 paper: Mapping[str, list[Any]]) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     ax[0].plot(paper["true_E"], paper["rel_error_pct"], "s--", label="paper")

@@ -21,10 +21,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from femreg_fenicsx.exceptions import SceneError
 
@@ -39,8 +42,16 @@ def _check_name(where: str, name: Any) -> None:
 
 
 def _check_tag(where: str, tag: Any) -> None:
-    if isinstance(tag, bool) or not isinstance(tag, int) or tag < 0:
+    if isinstance(tag, bool | np.bool_) or not isinstance(tag, numbers.Integral) or tag < 0:
         raise SceneError(f"{where}: tag must be a non-negative integer, got {tag!r}")
+
+
+def _finite(where: str, key: str, val: Any) -> float:
+    """``val`` as a Python float if it is a finite real number (numpy scalars included)."""
+    if isinstance(val, bool | np.bool_) or not isinstance(val, numbers.Real) \
+            or not math.isfinite(val):
+        raise SceneError(f"{where}: {key} must be a finite number, got {val!r}")
+    return float(val)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -66,10 +77,9 @@ class Subdomain:
         where = f"subdomain {self.name!r} (tag {self.tag})"
         _check_name(f"subdomain (tag {self.tag})", self.name)
         _check_tag(where, self.tag)
-        for key in ("E", "nu"):
-            val = getattr(self, key)
-            if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
-                raise SceneError(f"{where}: {key} must be a finite number, got {val!r}")
+        object.__setattr__(self, "tag", int(self.tag))
+        for key in ("E", "nu"):  # numpy scalars are numbers too: stored as Python floats
+            object.__setattr__(self, key, _finite(where, key, getattr(self, key)))
         if not self.E > 0:
             raise SceneError(f"{where}: E = {self.E} must be > 0")
         if not -1.0 < self.nu < 0.5:
@@ -98,6 +108,7 @@ class Boundary:
         where = f"boundary {self.name!r} (tag {self.tag})"
         _check_name(f"boundary (tag {self.tag})", self.name)
         _check_tag(where, self.tag)
+        object.__setattr__(self, "tag", int(self.tag))
         if self.role not in ROLES:
             raise SceneError(f"{where}: role = {self.role!r}, expected one of {ROLES}")
         if not isinstance(self.moving, bool):

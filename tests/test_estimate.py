@@ -515,10 +515,12 @@ def test_cli_estimate_outputs_and_resume(sphere_msh, shared_tmp, capsys):
     out = shared_tmp / "est"
     args = ["estimate", str(scene), "-o", str(out), "--synthetic-inward", "0.75",
             "--true-E", "inner=150"]
-    assert cli.main(args + ["--max-iterations", "4"]) == 0
+    # stopped by the iteration cap: written, but flagged and exit status 3, not success
+    assert cli.main(args + ["--max-iterations", "4"]) == 3
     comm.Barrier()
     r4 = json.loads((out / "result.json").read_text())
     assert r4["iterations"] == 4 and r4["reason"] == "max_iterations"
+    assert r4["trusted"] is False and "max_iterations" in r4["warnings"][0]
     assert len(_read_jsonl(out / "history.jsonl")) == 5
 
     assert cli.main(args + ["--resume"]) == 0
@@ -528,6 +530,7 @@ def test_cli_estimate_outputs_and_resume(sphere_msh, shared_tmp, capsys):
                 "ranks", "dolfinx_version"):
         assert key in res, key
     assert res["reason"] == "converged" and res["iterations"] > 4
+    assert res["trusted"] is True and res["warnings"] == []
     assert res["ranks"] == comm.size and res["dofs"] > 1000
     assert res["E"]["outer"] == 10.0
     assert abs(res["E"]["inner"] - 150.0) / 150.0 < 0.01, res["E"]

@@ -19,6 +19,7 @@ import dataclasses
 import logging
 import math
 import os
+import signal
 import socket
 import sys
 import time
@@ -559,6 +560,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     _setup_logging(args.verbose)
     comm = MPI.COMM_WORLD
+    # Ctrl-C as Python's KeyboardInterrupt (not a silent end), so that femreg can say what
+    # was kept (mesh.py keeps it so across gmsh, which resets SIGINT)
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args.func(args))
     except FemregError as err:  # raised on every rank (femreg_fenicsx.collective)

@@ -12,6 +12,7 @@ from mpi4py import MPI
 
 import dataclasses
 import logging
+import signal
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -240,7 +241,12 @@ _gmsh_on = False  # whether this process initialized gmsh (gmsh 4.8 has no isIni
 def _gmsh_start() -> None:
     global _gmsh_on
     if not _gmsh_on:
+        # gmsh >= 4.9 sets SIGINT to its default (Ctrl-C kills the process without a word):
+        # keep Python's KeyboardInterrupt, which lets femreg say what it kept
+        handler = signal.getsignal(signal.SIGINT)
         gmsh.initialize()
+        if handler is not None:
+            signal.signal(signal.SIGINT, handler)
         _gmsh_on = True
     gmsh.option.setNumber("General.Terminal", 0)
 

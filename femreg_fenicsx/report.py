@@ -43,14 +43,19 @@ def write_json(path: Path | str, data: Mapping[str, Any], comm: MPI.Comm = MPI.C
     path = Path(path)
     with collective(comm, f"writing {str(path)!r}"):
         if comm.rank == 0:
-            text = json.dumps(_jsonable(data), indent=2, allow_nan=False)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            try:
-                tmp.write_text(text)
-                tmp.replace(path)
-            finally:
-                tmp.unlink(missing_ok=True)
+            _atomic_write(path, json.dumps(_jsonable(data), indent=2, allow_nan=False))
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    """Write a file through a temporary one and a rename (no half-written file). Not
+    collective."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def write_text(path: Path | str, text: str, comm: MPI.Comm = MPI.COMM_WORLD) -> None:
@@ -58,12 +63,7 @@ def write_text(path: Path | str, text: str, comm: MPI.Comm = MPI.COMM_WORLD) -> 
     path = Path(path)
     with collective(comm, f"writing {str(path)!r}"):
         if comm.rank == 0:
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            try:
-                tmp.write_text(text)
-                tmp.replace(path)
-            finally:
-                tmp.unlink(missing_ok=True)
+            _atomic_write(path, text)
 
 
 def write_displacement(path: Path | str, u: dolfinx.fem.Function) -> None:

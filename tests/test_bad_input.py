@@ -488,7 +488,7 @@ def test_api_accepts_numpy_scalars():
     opts = EstimateOptions(max_iterations=np.int64(5), noise_fraction=np.float32(0.1),
                            force_degree=np.int32(3))
     assert opts.max_iterations == 5 and type(opts.max_iterations) is int
-    with pytest.raises(SceneError, match="E must be a finite number, got nan"):
+    with pytest.raises(SceneError, match=r"E must be a finite number, got (np.float64\()?nan"):
         Subdomain(tag=1, name="a", E=np.float64("nan"), nu=0.3)
     with pytest.raises(SceneError, match="two_trial"):
         EstimateOptions(two_trial="yes")
@@ -550,11 +550,17 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+def _child_env() -> dict[str, str]:
+    """The environment of a child femreg job: no MPI singleton variables, the repo first."""
+    env = clean_mpi_env()
+    env["PYTHONPATH"] = str(REPO) + ((":" + env["PYTHONPATH"]) if env.get("PYTHONPATH") else "")
+    return env
+
+
 def _mpirun(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
     launcher = mpi_launcher()
     assert launcher is not None, f"no MPI launcher for {MPI.Get_library_version()!r}"
-    env = clean_mpi_env()
-    env["PYTHONPATH"] = str(REPO) + ((":" + env["PYTHONPATH"]) if env.get("PYTHONPATH") else "")
+    env = _child_env()
     try:
         return subprocess.run([*launcher, "-n", "2", sys.executable, "-c", CHILD, *args],
                               env=env, capture_output=True, text=True, timeout=240, cwd=str(cwd))
@@ -618,8 +624,7 @@ def test_one_rank_fault_under_mpirun(case, shared_tmp):
             print("rank", MPI.COMM_WORLD.rank, "raised:", str(e)[:60], flush=True)
     """))
     launcher = mpi_launcher()
-    env = clean_mpi_env()
-    env["PYTHONPATH"] = str(REPO) + ((":" + env["PYTHONPATH"]) if env.get("PYTHONPATH") else "")
+    env = _child_env()
     try:
         r = subprocess.run([*launcher, "-n", "2", sys.executable, str(script)], env=env,
                            capture_output=True, text=True, timeout=240, cwd=str(shared_tmp))
@@ -627,3 +632,50 @@ def test_one_rank_fault_under_mpirun(case, shared_tmp):
         pytest.fail("a one-rank distance-map fault hung mpirun -n 2")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert r.stdout.count("raised: distance map 'outer_surface'") == 2, r.stdout
+
+
+# --- kills at several points, then --resume -------------------------------------------------------
+
+@pytest.mark.serial
+def test_killed_runs_resume_to_the_uninterrupted_E(case, shared_tmp):
+    """femreg estimate killed by SIGINT, SIGTERM and SIGKILL after 2, 5 and 9 iterations
+    (each a real child process); every --resume finishes, with a consistent history, at the
+    uninterrupted run's E to 2e-3 relative (a resumed L-BFGS-B starts with an empty memory,
+    so it does not retrace the path exactly; measured 3e-5 … 1.3e-4)."""
+    import signal  # noqa: PLC0415
+    import time  # noqa: PLC0415
+
+    env = _child_env()
+
+    def femreg(*args: str) -> list[str]:
+        return [sys.executable, "-c", CHILD, *args]
+
+    full = shared_tmp / "full"
+    r = subprocess.run(femreg(*estimate_args(case, full)), env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    E_full = json.loads((full / "result.json").read_text())["E"]["inner"]
+    n_full = json.loads((full / "result.json").read_text())["iterations"]
+    assert n_full > 12, n_full
+    for sig, after in ((signal.SIGINT, 2), (signal.SIGTERM, 5), (signal.SIGKILL, 9)):
+        out = shared_tmp / f"killed_{sig.name}"
+        p = subprocess.Popen(femreg(*estimate_args(case, out)), env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        hist = out / "history.jsonl"
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 240 and p.poll() is None:
+            if hist.is_file() and hist.read_text().count("\n") > after:
+                p.send_signal(sig)
+                break
+            time.sleep(0.005)
+        text, _ = p.communicate(timeout=120)
+        assert p.returncode != 0, f"{sig.name}: the run finished before the kill"
+        if sig == signal.SIGINT:
+            assert p.returncode == 130 and "interrupted" in text, text[-1500:]
+        assert not (out / "result.json").exists()
+        r = subprocess.run(femreg(*estimate_args(case, out, "--resume")), env=env,
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, (sig.name, r.stdout[-2000:], r.stderr[-2000:])
+        res = json.loads((out / "result.json").read_text())
+        assert [h["iteration"] for h in res["history"]] == list(range(res["iterations"] + 1))
+        assert abs(res["E"]["inner"] / E_full - 1) < 2e-3, (sig.name, res["E"], E_full)

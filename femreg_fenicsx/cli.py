@@ -549,6 +549,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_INTERRUPTED = False
+
+
+def _on_sigint(signum: int, frame: Any) -> None:
+    global _INTERRUPTED
+    _INTERRUPTED = True
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -563,17 +572,21 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C as Python's KeyboardInterrupt (not a silent end), so that femreg can say what
     # was kept (mesh.py keeps it so across gmsh, which resets SIGINT)
     if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGINT, _on_sigint)
+    interrupted = ("femreg: interrupted (finished iterations are in the output directory's "
+                   "history.jsonl and state.npz: --resume continues)")
     try:
         return int(args.func(args))
     except FemregError as err:  # raised on every rank (femreg_fenicsx.collective)
         _say(f"femreg: error: {err}")
         return 2
     except KeyboardInterrupt:
-        _say("femreg: interrupted (finished iterations are in the output directory's "
-             "history.jsonl and state.npz: --resume continues)")
+        _say(interrupted)
         return 130
     except Exception:
+        if _INTERRUPTED:  # the KeyboardInterrupt hit a PETSc callback, which re-raised it
+            _say(interrupted)  # as a PETSc error
+            return 130
         if comm.size == 1:
             raise
         # an unexpected error on some ranks only would leave the others waiting forever

@@ -30,7 +30,8 @@ from femreg_fenicsx.exceptions import TargetError
 
 __all__ = ["DistanceMap", "TargetSurface", "check_target_placement", "check_targets",
            "closest_point_backend", "closest_points", "jet_denoise", "point_triangle_closest",
-           "residual_jacobian", "residuals", "sphere_target", "target_from_displacement"]
+           "residual_jacobian", "residuals", "self_intersections", "sphere_target",
+           "target_from_displacement"]
 
 log = logging.getLogger(__name__)
 
@@ -573,6 +574,43 @@ def check_targets(surface_names: Sequence[str],
         raise TargetError(f"moving surfaces {missing} have no target")
 
 
+def self_intersections(V: np.ndarray, F: np.ndarray, limit: int = 10) -> list[tuple[int, int]]:
+    """Up to ``limit`` pairs of triangles (sharing no vertex) whose interiors cross: an edge
+    of one passes through the other. Candidates come from a k-d tree of the centroids within
+    the largest triangle diameter; exact segment–triangle tests decide. Not collective."""
+    from scipy.spatial import cKDTree  # noqa: PLC0415
+
+    A, B, C = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    cen = (A + B + C) / 3.0
+    diam = np.max([np.linalg.norm(A - B, axis=1), np.linalg.norm(B - C, axis=1),
+                   np.linalg.norm(C - A, axis=1)], axis=0)
+    pairs = cKDTree(cen).query_pairs(float(diam.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return []
+    i, j = pairs[:, 0], pairs[:, 1]
+    shared = (F[i][:, :, None] == F[j][:, None, :]).any(axis=(1, 2))
+    i, j = i[~shared], j[~shared]
+    hit = np.zeros(len(i), dtype=bool)
+    for s_, t in ((i, j), (j, i)):  # edges of s_ against triangle t
+        a, b, c = A[t], B[t], C[t]
+        e1, e2 = b - a, c - a
+        for p, q in ((A[s_], B[s_]), (B[s_], C[s_]), (C[s_], A[s_])):
+            d = q - p
+            h = np.cross(d, e2)
+            det = np.einsum("ij,ij->i", e1, h)
+            ok = np.abs(det) > 1e-14 * np.linalg.norm(d, axis=1) * diam[t] ** 2
+            inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+            w = p - a
+            u = inv * np.einsum("ij,ij->i", w, h)
+            qv = np.cross(w, e1)
+            v = inv * np.einsum("ij,ij->i", d, qv)
+            r = inv * np.einsum("ij,ij->i", e2, qv)
+            eps = 1e-9
+            hit |= ok & (u > eps) & (v > eps) & (u + v < 1 - eps) & (r > eps) & (r < 1 - eps)
+    k = np.flatnonzero(hit)[:limit]
+    return [(int(i[n]), int(j[n])) for n in k]
+
+
 def _is_closed(F: np.ndarray) -> bool:
     """Whether every edge of the triangles is shared by exactly two of them."""
     E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
@@ -595,7 +633,7 @@ DISTANCE_LIMIT = 0.5
 def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]],
                            targets: Mapping[str, TargetSurface | DistanceMap]) -> None:
     """Refuse targets that cannot be the deformed moving surfaces they are matched with, with
-    the numbers that show it: an area more than ``AREA_RATIO_LIMIT`` times larger or smaller
+    the numbers that show it: a target that intersects itself, an area more than ``AREA_RATIO_LIMIT`` times larger or smaller
     (wrong units: cm against mm is 100×; closed surfaces only), an RMS distance from the
     surface's vertices larger than ``DISTANCE_LIMIT`` of the surface's size (bounding-box
     diagonal: another coordinate frame or unit, another surface's target), or two surfaces
@@ -628,6 +666,10 @@ def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]]
                 f"target {name!r}: its area {a_t:.4g} is {ratio:.3g} times that of the moving "
                 f"surface {name!r} ({a_s:.4g}); expected within 1/{AREA_RATIO_LIMIT:g} … "
                 f"{AREA_RATIO_LIMIT:g} (wrong units? a factor 10 in length is 100 in area)")
+        crossing = self_intersections(t.vertices, t.triangles, limit=3)
+        if crossing:
+            raise TargetError(f"target {name!r} ({t.source}) intersects itself: triangles "
+                              f"{crossing} cross (a segmentation surface must not)")
         size = float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
         if dist(name, name) > DISTANCE_LIMIT * size:
             raise TargetError(

@@ -274,6 +274,19 @@ def test_tiny_target_far_away(capsys, shared_tmp, case):
     assert not (shared_tmp / "o").exists()
 
 
+def test_self_intersecting_target(capsys, shared_tmp, case):
+    def fold(V):
+        V = V.copy()
+        top = int(np.argmax(V[:, 2]))
+        V[top] = [0.1, 0.05, V[:, 2].min() - 0.5]  # through the opposite side
+        return V
+    bad = _target_file(case, shared_tmp, "outer_surface", fold)
+    files = dict(case["files"], outer_surface=bad)
+    refused(capsys, estimate_args(case, shared_tmp / "o", files=files), "outer_surface",
+            "intersects itself")
+    assert not (shared_tmp / "o").exists()
+
+
 def test_far_target_of_an_open_surface(box_scene, box_mesh):
     """Open moving surfaces get the distance check (no area check)."""
     from femreg_fenicsx.misfit import sphere_target  # noqa: PLC0415

@@ -167,16 +167,6 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def _prepare_outdir(path: str | None, *, resume: bool = False, overwrite: bool = False) -> Path:
-    """:func:`_check_outdir`, then create it (for commands that write a few files at the
-    end, without a lock). Collective."""
-    out = _check_outdir(path, resume=resume, overwrite=overwrite)
-    with collective(MPI.COMM_WORLD, f"creating the output directory {str(out)!r}"):
-        if MPI.COMM_WORLD.rank == 0:
-            out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
 def _radial(center: np.ndarray, magnitude: float):
     def fn(x: np.ndarray) -> np.ndarray:
         d = x - center[:, None]

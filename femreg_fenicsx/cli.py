@@ -344,8 +344,10 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     comm = MPI.COMM_WORLD
     if args.resume:
         with collective(comm, "--resume"):
-            if comm.rank == 0 and not (out / "state.npz").is_file():
-                raise FemregError(f"--resume: no checkpoint {str(out / 'state.npz')!r}")
+            state = out / "state.npz"
+            if comm.rank == 0 and not state.is_file():
+                raise FemregError(f"--resume: checkpoint {str(state)!r} is not a file"
+                                  if state.exists() else f"--resume: no checkpoint {str(state)!r}")
     targets = {name: TargetSurface.from_file(path, name).denoised(args.denoise_targets)
                .smoothed(smooth) for name, path in files.items()}
     md = meshmod.for_scene(scene, comm)

@@ -49,7 +49,6 @@ import hashlib
 import json
 import logging
 import math
-import numbers
 import os
 import time
 from collections.abc import Callable
@@ -64,6 +63,7 @@ from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.forward import DirichletToNeumann
 from femreg_fenicsx.misfit import residuals
 from femreg_fenicsx.reduced import ProfiledLnE, ReducedFunctional
+from femreg_fenicsx.scene import is_integer, is_real
 
 __all__ = ["EstimateOptions", "EstimationResult", "estimate", "initial_forces",
            "trust_warnings"]
@@ -115,35 +115,29 @@ class EstimateOptions:
                              "rule sees gradient components outside the basis), got mode = "
                              f"{self.mode!r}, force_variables = {self.force_variables!r}, "
                              f"stopping = {self.stopping!r}")
-        if isinstance(self.force_degree, bool) or not isinstance(self.force_degree, numbers.Integral) \
-                or self.force_degree < 0:
+        if not is_integer(self.force_degree) or self.force_degree < 0:
             raise SceneError(f"force_degree = {self.force_degree!r}, expected an integer >= 0")
         self.force_degree = int(self.force_degree)
         if self.initial_forces not in ("dirichlet", "zero"):
             raise SceneError(f"initial_forces = {self.initial_forces!r}, expected 'dirichlet' or 'zero'")
-        if not (_is_real(self.noise_fraction) and self.noise_fraction >= 0
+        if not (is_real(self.noise_fraction) and self.noise_fraction >= 0
                 and math.isfinite(self.noise_fraction)):
             raise SceneError(f"noise_fraction = {self.noise_fraction!r}, expected a number >= 0")
         self.noise_fraction = float(self.noise_fraction)
         for name in ("block_iterations", "max_iterations", "maxcor"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+            if not is_integer(v) or v < 1:
                 raise SceneError(f"{name} = {v!r}, expected a positive integer")
             setattr(self, name, int(v))
         for name in ("e_gradient_tol", "f_gradient_tol", "lnE_step_tol", "f_step_tol",
                      "E_min_ratio"):
             v = getattr(self, name)
-            if not (_is_real(v) and v > 0 and math.isfinite(v)):
+            if not (is_real(v) and v > 0 and math.isfinite(v)):
                 raise SceneError(f"{name} = {v!r}, expected a positive number")
             setattr(self, name, float(v))
         if not isinstance(self.two_trial, bool | np.bool_):
             raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
         self.two_trial = bool(self.two_trial)
-
-
-def _is_real(v: Any) -> bool:
-    """A real number, numpy scalars included, not a bool."""
-    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
 
 
 @dataclasses.dataclass

@@ -41,15 +41,24 @@ def _check_name(where: str, name: Any) -> None:
         raise SceneError(f"{where}: name must be a non-empty string, got {name!r}")
 
 
+def is_real(v: Any) -> bool:
+    """A real number, numpy scalars included, not a bool (the validators' notion)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+
+
+def is_integer(v: Any) -> bool:
+    """An integer, numpy integers included, not a bool."""
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool | np.bool_)
+
+
 def _check_tag(where: str, tag: Any) -> None:
-    if isinstance(tag, bool | np.bool_) or not isinstance(tag, numbers.Integral) or tag < 0:
+    if not is_integer(tag) or tag < 0:
         raise SceneError(f"{where}: tag must be a non-negative integer, got {tag!r}")
 
 
 def _finite(where: str, key: str, val: Any) -> float:
     """``val`` as a Python float if it is a finite real number (numpy scalars included)."""
-    if isinstance(val, bool | np.bool_) or not isinstance(val, numbers.Real) \
-            or not math.isfinite(val):
+    if not is_real(val) or not math.isfinite(val):
         raise SceneError(f"{where}: {key} must be a finite number, got {val!r}")
     return float(val)
 

@@ -2,7 +2,8 @@
 reproducibility, history / checkpoint / resume, the optimizer's modes and options, and the
 ``femreg estimate`` / ``femreg table1`` commands.
 
-Coarse meshes only (mesh size 0.8, ~2.1k dofs) so the file runs in about a minute.
+Coarse meshes (mesh size 0.8, ~2.1k dofs), except the README's Table 1, which runs at the
+README's mesh size 0.6 (3939 dofs, all nine cases and E = 1000: about 20 s serially).
 Every test is collective: all ranks call the same functions in the same order; files are
 read on every rank only after a barrier.
 
@@ -73,36 +74,78 @@ def _bcast_exists(path: Path) -> bool:
 
 # --- recovery ------------------------------------------------------------------------------------
 
-def test_table1_two_cases_within_one_percent(shared_tmp):
-    """true 100 from 200 and true 1000 from 1500 recovered within 1 %; table1.json, the
-    markdown beside the paper's and the plot are written."""
+#: README's "Table 1 (same-mesh synthetic targets, inward 0.75 on the outer sphere)",
+#: measured with ``femreg table1 --mesh-size 0.6`` (3939 dofs, DOLFINx 0.5.2, serial):
+#: true E -> (initial E, error in %, iterations); 168 iterations for the nine, and
+#: true E = 1000 from 1500: -0.045 % in 18 iterations.
+README_TABLE1_H = 0.6
+README_TABLE1 = {50: (100, -0.062, 32), 100: (200, -0.012, 25), 150: (200, -0.056, 11),
+                 200: (300, -0.001, 22), 250: (300, -0.008, 17), 300: (400, -0.069, 8),
+                 350: (400, -0.012, 16), 400: (500, -0.015, 18), 450: (500, -0.019, 19)}
+README_TABLE1_TOTAL = 168
+README_E1000 = (1500, -0.045, 18)
+
+
+def test_table1_as_the_readme_claims(shared_tmp):
+    """The README's Table 1 at its settings (mesh size 0.6, same-mesh targets, default
+    options), all nine cases and true E = 1000 from 1500: every case within the claimed
+    0.1 % and converged; the nine cases' iterations within 10 % of the documented 168 and
+    the E = 1000 case's within 10 % of its 18. (About 20 s serially; on 0.5.2 every figure
+    of the README is reproduced to its printed digits, on 2 ranks too. The wheel's 0.11 stack
+    meshes differently and takes 167 iterations, 24-39 per case.)
+
+    Also: table1.json, the histories, the markdown beside the paper's and the plot."""
     comm = MPI.COMM_WORLD
-    rows = table1(comm, mesh_size=H, true_E=[100, 1000], initial_E=[200, 1500],
+    true_E = [*README_TABLE1, 1000]
+    initial_E = [v[0] for v in README_TABLE1.values()] + [README_E1000[0]]
+    rows = table1(comm, mesh_size=README_TABLE1_H, true_E=true_E, initial_E=initial_E,
                   outdir=shared_tmp)
-    assert [r["true_E"] for r in rows] == [100.0, 1000.0]
+    assert [r["true_E"] for r in rows] == [float(e) for e in true_E]
+    # (true E, error %, iterations): measured, then documented, for the failure messages
+    summary = ([(r["true_E"], round(100 * r["rel_error"], 4), r["iterations"]) for r in rows],
+               README_TABLE1, README_E1000)
     for r in rows:
         assert r["reason"] == "converged", r
-        assert abs(r["rel_error"]) < 0.01, r
-        assert math.isclose(r["rel_error"], (r["recovered_E"] - r["true_E"]) / r["true_E"])
-        assert 1 <= r["iterations"] < 100
-    # the same recovered E on every rank (scipy runs redundantly on each)
-    assert comm.allgather(rows[0]["recovered_E"]) == [rows[0]["recovered_E"]] * comm.size
+        assert abs(r["rel_error"]) < 1e-3, summary  # the README: each within 0.1 %
+        # the error is that of the recovered E, computed here from the truth
+        assert r["rel_error"] == pytest.approx(r["recovered_E"] / r["true_E"] - 1,
+                                               rel=1e-12, abs=1e-15)
+    nine = sum(r["iterations"] for r in rows[:9])
+    assert abs(nine - README_TABLE1_TOTAL) <= 0.1 * README_TABLE1_TOTAL, summary
+    assert abs(rows[9]["iterations"] - README_E1000[2]) <= 0.1 * README_E1000[2], summary
+    # scipy runs redundantly on every rank: the same recovered E everywhere
+    for r in rows:
+        assert comm.allgather(r["recovered_E"]) == [r["recovered_E"]] * comm.size
 
     comm.Barrier()
     data = json.loads((shared_tmp / "table1.json").read_text())
-    assert data["mesh_size"] == H and data["ranks"] == comm.size
-    assert [c["true_E"] for c in data["cases"]] == [100.0, 1000.0]
-    assert data["cases"][1]["recovered_E"] == pytest.approx(rows[1]["recovered_E"], rel=1e-12)
-    assert data["paper"]["true_E"] == PAPER_TABLE1["true_E"]
-    # per-case estimation histories (outdir/case_E<true>/history.jsonl)
-    hist = _read_jsonl(shared_tmp / "case_E100" / "history.jsonl")
-    assert hist[-1]["iteration"] == rows[0]["iterations"]
+    assert data["mesh_size"] == README_TABLE1_H and data["ranks"] == comm.size
+    assert [c["true_E"] for c in data["cases"]] == [float(e) for e in true_E]
+    for c, r in zip(data["cases"], rows, strict=True):
+        assert c["recovered_E"] == pytest.approx(r["recovered_E"], rel=1e-12)
+        assert c["iterations"] == r["iterations"]
+    assert data["paper"] == PAPER_TABLE1
+    # per-case estimation histories (outdir/case_E<true>/history.jsonl): one record per
+    # iteration after the initial one, ending at the recovered E
+    for r in (rows[1], rows[9]):
+        hist = _read_jsonl(shared_tmp / f"case_E{r['true_E']:g}" / "history.jsonl")
+        assert [h["iteration"] for h in hist] == list(range(r["iterations"] + 1))
+        assert hist[0]["E"]["inner"] == r["initial_E"]
+        assert hist[-1]["E"]["inner"] == pytest.approx(r["recovered_E"], rel=1e-12)
 
+    # the markdown: our rows as computed, the totals summed here, the paper's table
     md_text = table1_markdown(rows, PAPER_TABLE1)
-    assert "Ours:" in md_text and "The paper (Table 1):" in md_text
-    assert f"{rows[0]['recovered_E']:.3f}" in md_text
-    assert "Total iterations 176;" in md_text  # the paper's nine cases: 100+33+11+8+5+6+4+5+4
-    png = shared_tmp / "table1_two.png"
+    ours, paper = md_text.split("The paper (Table 1):")
+    for r in rows:
+        line = (f"| {r['true_E']:g} | {r['initial_E']:g} | {r['recovered_E']:.3f} | "
+                f"{100 * r['rel_error']:+.3f}% | {r['iterations']} |")
+        assert ours.count(line) == 1, (line, ours)
+    worst = max(abs(r["rel_error"]) for r in rows)
+    total = sum(r["iterations"] for r in rows)
+    assert f"Total iterations {total}; largest |error| {100 * worst:.3f}%." in ours
+    assert "| 450 | 500 | 369.07 | -18.0% | 4 | - |" in paper
+    assert "Total iterations 176; largest |error| 18.0%." in paper  # 100+33+11+8+5+6+4+5+4
+    png = shared_tmp / "table1.png"
     table1_plot(png, rows, PAPER_TABLE1, comm)
     assert _bcast_exists(png)
     if comm.rank == 0:

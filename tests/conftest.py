@@ -4,8 +4,10 @@ Run serially (``python -m pytest tests``) and on two ranks
 (``mpirun -n 2 python -m pytest tests -m "not serial"``). Every rank runs the same tests in
 the same order, so session fixtures (meshes) are created collectively at the same point.
 
-Markers: ``serial`` (skipped when COMM_WORLD has more than one rank), ``mpi`` (meaningful on
-several ranks, passes trivially on one), ``slow`` (skipped unless ``FEMREG_SLOW=1``).
+Markers: ``serial`` (skipped when COMM_WORLD has more than one rank), ``mpi`` (compares a
+COMM_SELF run with a COMM_WORLD run: skipped on one rank, where the two are the same
+communicator size and the comparison would pass trivially), ``slow`` (skipped unless
+``FEMREG_SLOW=1``).
 """
 
 import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
@@ -28,18 +30,25 @@ SLOW = os.environ.get("FEMREG_SLOW", "") not in ("", "0")
 
 
 def pytest_collection_modifyitems(config, items):
-    """Skip ``slow`` tests unless FEMREG_SLOW=1, and ``serial`` tests on several ranks.
+    """Skip ``slow`` tests unless FEMREG_SLOW=1, ``serial`` tests on several ranks and ``mpi``
+    tests (serial = parallel comparisons) on one rank, so that the serial stage does not count
+    a run compared with itself as a pass.
 
-    Both decisions are the same on every rank, so all ranks run the same tests in order.
+    The decisions are the same on every rank, so all ranks run the same tests in order.
     """
     size = MPI.COMM_WORLD.size
     skip_slow = pytest.mark.skip(reason="slow: set FEMREG_SLOW=1 to run")
     skip_serial = pytest.mark.skip(reason=f"serial: runs on one rank only (COMM_WORLD has {size})")
+    skip_mpi = pytest.mark.skip(reason="mpi: compares a 1-rank with a multi-rank run, which "
+                                       "are the same on one rank: run under mpirun -n 2")
     for item in items:
         if "slow" in item.keywords and not SLOW:
             item.add_marker(skip_slow)
         if "serial" in item.keywords and size > 1:
             item.add_marker(skip_serial)
+        if "mpi" in item.keywords and size == 1:
+            assert "serial" not in item.keywords, f"{item.nodeid}: both serial and mpi"
+            item.add_marker(skip_mpi)
 
 
 @pytest.fixture(autouse=True)

@@ -163,9 +163,6 @@ def _serial_on_rank0(fn):
 def test_serial_equals_parallel_pressure_targets(sphere_msh, md):
     """Pressure targets, zero initial forces (no prescribed-displacement solve): the
     recovered E on COMM_WORLD equals a COMM_SELF run on the same .msh to 1e-8."""
-    comm = MPI.COMM_WORLD
-    if comm.size == 1:
-        pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
     opts = EstimateOptions(initial_forces="zero")
 
     def run(meshdata):
@@ -190,8 +187,6 @@ def test_serial_equals_parallel(sphere_msh, md):
     the same .msh. (With solve_prescribed given a ghosted right-hand side, 2 ranks gave
     99.95951424397 against 99.95951424178 serial here: 2e-11 relative.)"""
     comm = MPI.COMM_WORLD
-    if comm.size == 1:
-        pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
     opts = EstimateOptions()
     rec_par, res_par, rf = table1_case(md, true_E=100.0, initial_E=200.0, mesh_size=H,
                                        options=opts)
@@ -224,9 +219,6 @@ def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
     while E wanders over about ±1 σ, the rounding differences of 1 and 2 ranks grow about
     1.3× per evaluation (1e-12 at evaluation 25, 1e-3 at 110), and the two runs stopped up
     to 0.1–0.45 σ apart (1.2e-3 on 0.9: the failure this test had)."""
-    comm = MPI.COMM_WORLD
-    if comm.size == 1:
-        pytest.skip("compares a 1-rank with a multi-rank run: run under mpirun -n 2")
     opts = EstimateOptions(force_basis="polynomial", force_degree=3, noise_fraction=0.1)
 
     def run(meshdata):

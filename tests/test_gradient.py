@@ -397,8 +397,8 @@ def test_fixed_vertices_get_no_gradient(box_scene, box_mesh, box_targets):
 @pytest.mark.mpi
 def test_serial_and_parallel_agree(msh, self_md, truth, sphere_rf, x0):
     """The same .msh on COMM_SELF (rank 0) and on COMM_WORLD: same Φ and gradient (forces
-    and controls are ordered by node id, independent of the partition). On one rank this
-    compares two serial runs."""
+    and controls are ordered by node id, independent of the partition). Skipped on one rank
+    (``mpi``), where it would compare two serial runs."""
     def serial():
         fp = ForwardProblem(sphere_scene(msh), self_md, options_prefix="test_self_")
         try:

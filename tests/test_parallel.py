@@ -1,6 +1,7 @@
 """Serial and parallel runs agree: the same .msh read on COMM_SELF (each rank, a serial
 reference) and on COMM_WORLD gives the same surface displacements and force vectors in
-node-id order. On one rank the two coincide and the tests pass trivially."""
+node-id order. On one rank the two coincide, so the comparisons are marked ``mpi`` and
+skipped there (tests/conftest.py); the child-job test runs serially and starts 2 ranks."""
 
 import femreg_fenicsx  # noqa: F401, I001
 
@@ -16,8 +17,6 @@ from conftest import REPO, clean_mpi_env, mpi_launcher, rel_diff
 
 from femreg_fenicsx import ForwardProblem
 from femreg_fenicsx import mesh as meshmod
-
-pytestmark = pytest.mark.mpi
 
 H = 0.4
 TOL = 1e-10
@@ -46,6 +45,7 @@ def box_pair(box_msh, box_scene):
     yield from _serial_and_parallel(box_scene, box_msh)
 
 
+@pytest.mark.mpi
 def test_same_mesh_and_node_sets(sphere_pair, box_pair):
     for serial, par in (sphere_pair, box_pair):
         assert serial.comm.size == 1 and par.comm.size == MPI.COMM_WORLD.size
@@ -61,6 +61,7 @@ def test_same_mesh_and_node_sets(sphere_pair, box_pair):
                                        serial.surfaces[name].coords, rtol=0, atol=1e-12)
 
 
+@pytest.mark.mpi
 def test_pressure_forces_are_the_same(sphere_pair, box_pair):
     for serial, par in (sphere_pair, box_pair):
         fs, fp_ = serial.pressure_forces(1.0), par.pressure_forces(1.0)
@@ -70,6 +71,7 @@ def test_pressure_forces_are_the_same(sphere_pair, box_pair):
         assert rel_diff(MPI.COMM_WORLD.bcast(fp_, root=0), fp_) == 0.0
 
 
+@pytest.mark.mpi
 def test_floating_pressure_same_displacement(sphere_pair):
     serial, par = sphere_pair
     us = serial.solve_forces(serial.pressure_forces(1.0))
@@ -83,6 +85,7 @@ def test_floating_pressure_same_displacement(sphere_pair):
     up.destroy()
 
 
+@pytest.mark.mpi
 def test_layered_box_same_displacement(box_pair):
     serial, par = box_pair
     rng = np.random.default_rng(2024)  # same on all ranks
@@ -98,6 +101,7 @@ def test_layered_box_same_displacement(box_pair):
     up.destroy()
 
 
+@pytest.mark.mpi
 def test_prescribed_displacement_same(sphere_pair):
     serial, par = sphere_pair
 
@@ -114,7 +118,7 @@ def test_prescribed_displacement_same(sphere_pair):
     up.destroy()
 
 
-@pytest.mark.skipif(MPI.COMM_WORLD.size == 1, reason="compares 1 rank with several")
+@pytest.mark.mpi
 @pytest.mark.parametrize("kind", ["P2", "P2-P1"])
 @pytest.mark.parametrize("case", ["spheres", "box"])
 def test_higher_order_serial_equals_parallel(sphere_msh, box_msh, box_scene, kind, case):

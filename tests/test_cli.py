@@ -33,7 +33,12 @@ def test_version(capsys):
 
 
 def test_no_command_prints_help(capsys):
+    """No command: exit 2 and the usage with every subcommand (not just the exit status)."""
     assert main([]) == 2
+    out = capsys.readouterr().out
+    assert out.startswith("usage: femreg"), out
+    for command in ("forward", "mesh", "demo", "estimate", "table1"):
+        assert command in out, (command, out)
 
 
 def test_forward_shipped_scene(shared_tmp, capsys):

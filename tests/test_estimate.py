@@ -542,6 +542,10 @@ def test_cli_table1_outputs(shared_tmp, capsys):
     text = (out / "table1.md").read_text()
     assert f"mesh size {H}" in text and "The paper (Table 1):" in text
     assert text.count("\n| 450 | 500 |") == 2  # our row and the paper's
+    for c in data["cases"]:  # our rows are the json's cases, not just a header
+        assert (f"| {c['true_E']:g} | {c['initial_E']:g} | {c['recovered_E']:.3f} | "
+                f"{100 * c['rel_error']:+.3f}% | {c['iterations']} |") in text, (c, text)
+        assert c["rel_error"] == pytest.approx(c["recovered_E"] / c["true_E"] - 1, rel=1e-12)
     assert (out / "table1.png").stat().st_size > 5000
     if comm.rank == 0:
         assert "Table 1: two spheres" in capsys.readouterr().out

@@ -436,6 +436,13 @@ def test_fixed_dofs_are_exactly_zero(box_fp):
     u.destroy()
 
 
-def test_dofs_is_global_count(box_fp):
+def test_dofs_is_global_count(box_fp, box_msh):
+    """P1: three unknowns per mesh node, the nodes counted by meshio from the .msh file
+    itself (independently of DOLFINx's partitioned dofmap), on any rank count."""
+    meshio = pytest.importorskip("meshio")
+    m = meshio.read(box_msh)
+    used = np.unique(np.concatenate([c.data.ravel() for c in m.cells if c.type == "tetra"]))
+    assert len(used) == len(m.points)  # every node is a vertex of some tetrahedron
+    assert box_fp.dofs == 3 * len(m.points)
     n = box_fp.comm.allreduce(box_fp.V.dofmap.index_map.size_local, op=MPI.SUM)
-    assert box_fp.dofs == 3 * n > 0
+    assert box_fp.dofs == 3 * n

@@ -514,7 +514,15 @@ def test_jet_denoise_reduces_noise_without_shrinking():
 
 def test_jet_denoise_bad_radius():
     t = sphere_target("s", 3.0, subdivisions=3)
-    assert TargetSurface("s", t.vertices, t.triangles).denoised(0.0).vertices is not None
+    # radius 0: the surface unchanged (the same vertices, no normals fitted); a positive
+    # radius does move vertices (by O(radius^4 / R^3) on a clean sphere, so not by much)
+    plain = TargetSurface("s", t.vertices, t.triangles)
+    same = plain.denoised(0.0)
+    np.testing.assert_array_equal(same.vertices, t.vertices)
+    np.testing.assert_array_equal(same.triangles, t.triangles)
+    assert same.normals is None and "denoised" not in same.source
+    moved = plain.denoised(0.5)
+    assert 0 < np.abs(moved.vertices - t.vertices).max() < 1e-2 and moved.normals is not None
     with pytest.raises(TargetError, match="radius"):
         jet_denoise(t.vertices, t.triangles, -1.0)
     with pytest.raises(TargetError, match="neighbours"):

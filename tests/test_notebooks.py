@@ -33,10 +33,15 @@ def _run(name: str, tmp_path: Path) -> dict[str, float]:
 
 @pytest.mark.serial
 def test_notebook_table1(tmp_path):
+    """Quick mode: true E 50, 250, 450 at mesh size 0.7 (2796 dofs). Measured: largest
+    error 0.084 % in 45 iterations (0.5.2), 0.103 % in 32 (0.11); the paper: 18 % in
+    100 + 5 + 4 = 109. (The README's 0.1 % is claimed at mesh size 0.6, asserted in
+    tests/test_estimate.py.)"""
     r = _run("table1.py", tmp_path)
     assert r["cases"] == 3
-    assert 0 <= r["max_rel_error"] < 0.01
-    assert r["iterations"] >= 3 and r["dofs"] > 1000
+    assert 0 <= r["max_rel_error"] < 2e-3, r
+    assert 3 * 3 <= r["iterations"] <= 109, r  # at least 3 a case, at most the paper's
+    assert 2000 < r["dofs"] < 4000, r
     assert (tmp_path / "table1.png").stat().st_size > 5000
 
 

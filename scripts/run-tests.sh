@@ -11,9 +11,9 @@
 #                    Open MPI 5 with --oversubscribe binds no cores, and two OpenBLAS threads
 #                    per rank on two cores made one test file 7x slower); --oversubscribe
 #                    only when the rank count exceeds the cores
-#            lint    ruff check femreg_fenicsx tests scripts (debian
-#                    only; skipped with a
-#                    message when ruff is not installed, a failure under CI)
+#            lint    ruff check femreg_fenicsx tests scripts notebooks benchmarks (debian
+#                    only; skipped with a message when ruff is not installed, a failure
+#                    under CI)
 #            default: serial mpi (+ lint for debian)
 #
 # Environment knobs:
@@ -106,7 +106,7 @@ for stage in "$@"; do
         lint)
             [ "$ENV_NAME" = debian ] || die "lint runs in the debian env only"
             if [ -x "$FEMREG_ROOT/.venv/bin/ruff" ]; then
-                run_stage lint "$FEMREG_ROOT/.venv/bin/ruff" check femreg_fenicsx tests scripts || failed+=(lint)
+                run_stage lint "$FEMREG_ROOT/.venv/bin/ruff" check femreg_fenicsx tests scripts notebooks benchmarks || failed+=(lint)
             elif [ -n "${CI:-}" ]; then
                 log "[$ENV_NAME/lint] FAILED: ruff is not installed in .venv (scripts/setup-debian.sh --lint)"
                 failed+=(lint)

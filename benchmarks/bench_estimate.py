@@ -29,9 +29,9 @@ Run::
     PYTHONPATH=. /usr/bin/python3 benchmarks/bench_estimate.py --quick
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001  (femreg_fenicsx must precede petsc4py/mpi4py)
 
-import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must be initialised before petsc4py)
+import femreg_fenicsx  # noqa: F401  (first: the PyPI wheel must be initialised before petsc4py)
 
 import argparse
 import dataclasses

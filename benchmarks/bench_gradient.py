@@ -33,9 +33,9 @@ Run::
     PYTHONPATH=. .venv-wheel/bin/python benchmarks/bench_gradient.py
 """
 
-from __future__ import annotations
+from __future__ import annotations  # noqa: I001  (femreg_fenicsx must precede petsc4py/mpi4py)
 
-import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must be initialised before petsc4py)
+import femreg_fenicsx  # noqa: F401  (first: the PyPI wheel must be initialised before petsc4py)
 
 import argparse
 import json
@@ -260,11 +260,11 @@ def run_size(h: float, repeats: int, n_solves: int, n_sub: int, warm: bool = Fal
                 x = x.copy()
                 x[rf.F_slice] *= 1 + 1e-3 * rng.standard_normal(rf.n_F)
                 xa = x.copy()
-                phi.append(measure(lambda xa=xa: rf(xa), fp))
+                phi.append(measure(lambda xa=xa, rf=rf: rf(xa), fp))
                 x = x.copy()
                 x[rf.F_slice] *= 1 + 1e-3 * rng.standard_normal(rf.n_F)
                 xb = x.copy()
-                both.append(measure(lambda xb=xb: rf.value_and_gradient(xb), fp))
+                both.append(measure(lambda xb=xb, rf=rf: rf.value_and_gradient(xb), fp))
             r["F_change"] = {"phi": median_record(phi), "phi_grad": median_record(both)}
             r["closest_points_alone"] = closest_point_times(rf, x, max(repeats, 3))
             r["paper_per_parameter"] = per_parameter_gradient(rf, x, n_sub)
@@ -280,11 +280,11 @@ def run_size(h: float, repeats: int, n_solves: int, n_sub: int, warm: bool = Fal
             x = x.copy()
             x[rf.E_slice] *= 1.001
             xa = x.copy()
-            phi.append(measure(lambda xa=xa: rf(xa), fp))
+            phi.append(measure(lambda xa=xa, rf=rf: rf(xa), fp))
             x = x.copy()
             x[rf.E_slice] *= 1.001
             xb = x.copy()
-            both.append(measure(lambda xb=xb: rf.value_and_gradient(xb), fp))
+            both.append(measure(lambda xb=xb, rf=rf: rf.value_and_gradient(xb), fp))
         r["E_change"] = {"phi": median_record(phi), "phi_grad": median_record(both)}
         r["stats"] = fp.stats.as_dict()
         rec[reuse] = r

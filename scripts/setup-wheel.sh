@@ -2,9 +2,28 @@
 # PyPI's DOLFINx wheel stack (dolfinx-solver-real, MPICH): venv .venv-wheel from pyenv's
 # Python >= 3.12, femreg_fenicsx installed editable (--no-deps). Idempotent.
 # Override the interpreter with FEMREG_WHEEL_PYTHON=/path/to/python3.12.
+#
+# Opt-in: --adjoint also installs dolfinx-adjoint and its pure-Python dependencies for
+# benchmarks/bench_adjoint.py (nothing else, neither the tests nor the default setup, uses
+# them). Each goes in with --no-deps: dolfinx-adjoint and fenicsx-compat require the
+# distribution "fenics-dolfinx", which the wheel stack provides as dolfinx-solver-real, so
+# pip's resolver would otherwise pull a second DOLFINx (and numpy/petsc4py/mpi4py) over it.
 set -euo pipefail
 . "$(dirname "${BASH_SOURCE[0]}")/common.sh"
 cd "$FEMREG_ROOT"
+
+WITH_ADJOINT=0
+for arg in "$@"; do
+    case "$arg" in
+        --adjoint) WITH_ADJOINT=1 ;;
+        -h|--help) sed -n '2,9p' "${BASH_SOURCE[0]}"; exit 0 ;;
+        *) die "unknown option $arg (expected --adjoint)" ;;
+    esac
+done
+# dolfinx-adjoint 0.4 needs: pyadjoint-ad (-> checkpoint_schedules, scipy, sympy -> mpmath),
+# fenicsx-compat, packaging, h5py; scipy, numpy and packaging are in the stack already.
+ADJOINT_PIP=(dolfinx-adjoint==0.4.0 pyadjoint-ad==2026.10.0 fenicsx-compat==0.4.0
+             checkpoint_schedules==1.0.4 sympy==1.14.0 mpmath==1.3.0 h5py==3.16.0)
 
 VENV="$FEMREG_ROOT/.venv-wheel"
 VPY="$VENV/bin/python"
@@ -66,3 +85,16 @@ print(f"[femreg] wheel env: Python {sys.version.split()[0]}, dolfinx {dolfinx.__
       f"petsc4py {petsc4py.__version__}, mpi4py {mpi4py.__version__}, gmsh {gmsh.__version__}",
       file=sys.stderr)
 PY
+
+if [ "$WITH_ADJOINT" = 1 ]; then
+    log "pip --no-deps: ${ADJOINT_PIP[*]} into $VENV (for benchmarks/bench_adjoint.py)"
+    "$VPY" -m pip install -q --no-deps "${ADJOINT_PIP[@]}"
+    "$VPY" - <<'PY' || die "dolfinx-adjoint does not import in the wheel env"
+import sys
+import femreg_fenicsx  # noqa: F401  (imports dolfinx_solver first)
+import dolfinx_adjoint, pyadjoint, checkpoint_schedules, fenicsx_compat, sympy, h5py  # noqa
+import dolfinx, numpy
+print(f"[femreg] dolfinx-adjoint {dolfinx_adjoint.__version__} on dolfinx {dolfinx.__version__}, "
+      f"numpy {numpy.__version__}", file=sys.stderr)
+PY
+fi

@@ -375,7 +375,7 @@ def part_estimate(s: Setting, fn, iterations: int, label: str) -> dict:
            "J_end": float(r.fun), "E_end": float(100.0 * r.x[0]),
            "factorizations": e1["factorizations"] - e0["factorizations"],
            "solves": e1["solves"] - e0["solves"], "loadavg_1min": [l0, load1()],
-           "x_end": r.x.tolist(), "history_J": history}
+           "f_end_max_abs_scaled": float(np.abs(r.x[1:]).max()), "history_J": history}
     if st0 is not None:
         st1 = fp.stats.as_dict()
         out["ours_stats"] = {k: st1[k] - st0[k] for k in st1}

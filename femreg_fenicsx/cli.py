@@ -290,6 +290,18 @@ def _smooth_levels(args: argparse.Namespace, other_mesh: bool = False) -> int:
     return smooth
 
 
+def _parameter_controls(items: list[str] | None) -> dict[str, list[str]]:
+    """--estimate-parameter NAME:SUBDOMAIN (repeatable) → {NAME: [SUBDOMAIN, ...]}."""
+    out: dict[str, list[str]] = {}
+    for item in items or []:
+        name, sep, sub = (t.strip() for t in item.partition(":"))
+        if not sep or not name or not sub:
+            raise FemregError(f"--estimate-parameter {item!r}: expected NAME:SUBDOMAIN, e.g. "
+                              "nu:core")
+        out.setdefault(name, []).append(sub)
+    return out
+
+
 def _pairs(items: list[str], what: str) -> dict[str, str]:
     out: dict[str, str] = {}
     for item in items or []:
@@ -361,9 +373,11 @@ def cmd_estimate(args: argparse.Namespace) -> int:
                                     denoise=args.denoise_targets, smooth=smooth)
     fp = forward_problem(scene, md, reuse=_reuse(args), solver=args.solver,
                         discretization=args.element)
-    rf = ReducedFunctional(fp, targets)  # checks the targets against their surfaces
-    _say(f"{scene.name}: {fp.dofs} dofs, {rf.n_E} moduli and {rf.n_F} force components to "
-         f"estimate on {comm.size} rank(s); {fp.treatment}")
+    # checks the targets against their surfaces, and the parameter controls
+    rf = ReducedFunctional(fp, targets, parameters=_parameter_controls(args.estimate_parameter))
+    extra = f", {rf.n_theta} further parameters ({', '.join(rf.theta_names)})" if rf.n_theta else ""
+    _say(f"{scene.name}: {fp.dofs} dofs, {rf.n_E} moduli and {rf.n_F} force components{extra} "
+         f"to estimate on {comm.size} rank(s); {fp.treatment}")
     with _run_lock(out):
         res = estimate(rf, opts, outdir=out, resume=args.resume, overwrite=args.overwrite)
         if args.discretization_check != "off":
@@ -384,6 +398,10 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         std = (res.lnE_std or {}).get(name)
         _say(f"  E[{name}] = {e:.6g}  (E/E_ref = {res.E_ratio[name]:.6g})"
              + (f"  ± {100 * std:.2g} % (1σ, linearized)" if std is not None else ""))
+    for name, v in res.parameters.items():
+        std = (res.parameter_std or {}).get(name)
+        _say(f"  {name} = {v:.6g}" + (f"  ± {std:.2g} (1σ, linearized)" if std is not None
+                                      else ""))
     chk = res.discretization_check
     if chk and "relative_change" in chk:
         _say(f"  discretization check: on {chk['element']} ({chk['dofs']} dofs) E changes by "
@@ -561,6 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--true-E", action="append", metavar="NAME=VALUE",
                    help="true E of a subdomain for synthetic targets")
     e.add_argument("--resume", action="store_true", help="continue from DIR's checkpoint")
+    e.add_argument("--estimate-parameter", action="append", metavar="NAME:SUBDOMAIN",
+                   help="also estimate this parameter of the law in this subdomain (e.g. "
+                        "nu:core; repeatable); ν is bounded to [0.01, 0.4999]")
     e.add_argument("--discretization-check", default="off", choices=["off", "auto", "P2", "P2-P1"],
                    help="after the estimate, re-estimate E on a higher-order element of the same "
                         "mesh and report the change (about the discretization error of E; 'auto': "

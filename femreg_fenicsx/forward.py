@@ -16,7 +16,8 @@ per subdomain is assembled once on one shared sparsity pattern and
 when it is not zero: a law affine in E);
 otherwise K is assembled at each new E. The factorization is kept: a new right-hand side
 costs a triangular solve, a new E a numeric refactorization (same pattern). Every solve
-checks its residual: one above ``residual_tol`` is a :class:`SolverError` naming the scene.
+checks its normwise backward error |K x − b| / (|K| |x| + |b|): one above ``residual_tol``
+is a :class:`SolverError` naming the scene.
 
 Constraints exist only on ``fixed`` boundaries (rows/columns eliminated, unit diagonal);
 force unknowns only on the vertices of ``force`` boundaries (minus fixed vertices).
@@ -223,6 +224,8 @@ class Stats:
     krylov_iterations: int = 0
     krylov_fallbacks: int = 0
     krylov_s: float = 0.0
+    #: iterative-refinement steps of direct solves (nearly singular K)
+    refinements: int = 0
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
@@ -257,8 +260,10 @@ class ForwardProblem:
         krylov_rtol, krylov_max_it: Tolerance and iteration cap of the ``"krylov"`` route.
         krylov_refactor_its: When a kept-factorization CG solve needed more iterations than
             this, the next solve at a new E refactorizes first.
-        residual_tol: Largest accepted relative residual |K x − b| / |b| of a solve (default
-            1e-8 for direct solvers, 100 × ``ksp_rtol`` for iterative ones).
+        residual_tol: Largest accepted normwise backward error |K x − b|∞ / (|K|∞ |x|∞ +
+            |b|∞) of a solve (default 1e-10 for direct solvers, which may take up to
+            ``REFINEMENT_STEPS`` steps of iterative refinement to meet it, and 100 ×
+            ``ksp_rtol`` for iterative ones).
 
     Attributes:
         disc: The discretization; ``V`` its P1 vertex space, ``W`` its solution space.
@@ -410,7 +415,7 @@ class ForwardProblem:
         opts.update(petsc_options or {})
         self._solver_opts = dict(opts)
         if residual_tol is None:
-            residual_tol = 1e-8 if direct else 100.0 * float(opts.get("ksp_rtol", 1e-12))
+            residual_tol = 1e-10 if direct else 100.0 * float(opts.get("ksp_rtol", 1e-12))
         if not (is_real(residual_tol) and residual_tol > 0):
             raise SceneError(f"residual_tol = {residual_tol!r}, expected a number > 0")
         self.residual_tol = float(residual_tol)
@@ -640,6 +645,7 @@ class ForwardProblem:
             self._K_fact.zeroRowsColumns(self._pins_global, diag=1.0)
         self.ksp.setOperators(self._K_fact)
         self.ksp.setUp()
+        self._K_fact_norm = self._K_fact.norm(PETSc.NormType.NORM_INFINITY)
         self._release_options(self._prefix)
         dt = time.perf_counter() - t0
         self.stats.factorizations += 1
@@ -730,35 +736,71 @@ class ForwardProblem:
             arr[self._pins_local] = 0.0
             self._work.stateIncrease()  # (raw writes keep PETSc's cached norms)
             b = self._work
+        self._ksp_solve(b, x)
+        singular = self.floating and self.floating_treatment != "support"
+        if self.solver in DIRECT:
+            # iterative refinement on the kept factorization (a triangular solve each) when a
+            # nearly singular K leaves the direct solve above tolerance; the check below
+            # still has the last word
+            for _ in range(self.REFINEMENT_STEPS):
+                eta = self._backward_error(self._K_fact, x, b, singular, self._K_fact_norm)
+                if eta <= self.residual_tol:
+                    break
+                dx = x.duplicate()
+                self._res.scale(-1.0)  # b − K x
+                self._ksp_solve(self._res, dx)
+                x.axpy(1.0, dx)
+                dx.destroy()
+                self.stats.refinements += 1
+        self.check_residual(self._K_fact, x, b, "solve", singular=singular,
+                            A_norm=self._K_fact_norm)
+
+    #: iterative-refinement steps a direct solve may take to meet ``residual_tol``
+    REFINEMENT_STEPS = 3
+
+    def _ksp_solve(self, b: PETSc.Vec, x: PETSc.Vec) -> None:
         self.ksp.solve(b, x)
         reason = self.ksp.getConvergedReason()
         if reason < 0:
             raise SolverError(f"scene {self.scene.name!r}: linear solve diverged "
                               f"(KSP reason {reason})")
-        self.check_residual(self._K_fact, x, b, "solve",
-                            singular=self.floating and self.floating_treatment != "support")
 
-    def check_residual(self, A: PETSc.Mat, x: PETSc.Vec, b: PETSc.Vec, what: str, *,
-                       singular: bool = False) -> float:
-        """|A x − b| / |b|; above ``residual_tol`` a :class:`SolverError`. With ``singular``
-        (A has the rigid modes as null space) the part of the residual along them, which no
-        solution can remove, is left out. Collective."""
+    def _backward_error(self, A: PETSc.Mat, x: PETSc.Vec, b: PETSc.Vec, singular: bool,
+                        A_norm: float | None = None) -> float:
+        """The normwise backward error |A x − b|∞ / (|A|∞ |x|∞ + |b|∞) (rigid modes left out
+        of the residual when ``singular``): the relative change of A and b of which x is the
+        exact solution. For A of the solution space's size the residual A x − b is left in
+        ``self._res``. Collective."""
         r = A.createVecLeft() if A.getLocalSize()[0] != self._res.getLocalSize() else self._res
         A.mult(x, r)
         r.axpy(-1.0, b)
         if singular:
             self._nullspace.remove(r)
-        nb = b.norm()
-        rel = r.norm() / nb if nb > 0 else r.norm()
+        inf = PETSc.NormType.NORM_INFINITY
+        nA = A.norm(inf) if A_norm is None else A_norm
+        scale = nA * x.norm(inf) + b.norm(inf)
+        nr = r.norm(inf)
         if r is not self._res:
             r.destroy()
-        if not rel <= self.residual_tol:
+        return float(nr / scale) if scale > 0 else float(nr)
+
+    def check_residual(self, A: PETSc.Mat, x: PETSc.Vec, b: PETSc.Vec, what: str, *,
+                       singular: bool = False, A_norm: float | None = None) -> float:
+        """The normwise backward error of a solve, |A x − b|∞ / (|A|∞ |x|∞ + |b|∞); above
+        ``residual_tol`` a :class:`SolverError`. Backward, not |A x − b| / |b|: a backward-
+        stable solve of a nearly singular system (a body held by a thin strip) leaves
+        |A x − b| / |b| ≈ cond · ε although x is as exact as the data allow. With
+        ``singular`` (A has the rigid modes as null space) the part of the residual along
+        them, which no solution can remove, is left out. Collective."""
+        eta = self._backward_error(A, x, b, singular, A_norm)
+        if not eta <= self.residual_tol:
             raise SolverError(
-                f"scene {self.scene.name!r}: the {what} left a relative residual "
-                f"|Kx − b|/|b| = {rel:.2e} > {self.residual_tol:.0e} ({self.treatment}); the "
-                "system is (nearly) singular or too ill-conditioned for this solver: check "
-                "the fixed boundaries and the stiffness contrast, or use a direct solver")
-        return float(rel)
+                f"scene {self.scene.name!r}: the {what} left a normwise backward error "
+                f"|Kx − b|/(|K||x| + |b|) = {eta:.2e} > {self.residual_tol:.0e} "
+                f"({self.treatment}); the system is (nearly) singular or too ill-conditioned "
+                "for this solver: check the fixed boundaries and the stiffness contrast, or "
+                "use a direct solver")
+        return eta
 
     def _solve_krylov(self, b: PETSc.Vec, x: PETSc.Vec) -> bool:
         """CG with the kept factorization of K(E_old) as preconditioner; False if too slow."""
@@ -780,16 +822,19 @@ class ForwardProblem:
         return ok
 
     # --- sensitivities ----------------------------------------------------------------------------
-    def dK_u(self, j: int, u: PETSc.Vec, y: PETSc.Vec | None = None) -> PETSc.Vec:
-        """y = ∂R/∂E_j at the state u, R(u) = K u − F the residual: (∂K/∂E_j) u
-        (constrained rows zero). Collective."""
+    def dK_u(self, j: int, u: PETSc.Vec, y: PETSc.Vec | None = None, *,
+             name: str = "E") -> PETSc.Vec:
+        """y = ∂R/∂θ_j at the state u, R(u) = K u − F the residual and θ = ``name`` (E by
+        default, or ``"nu"`` / a user parameter): (∂K/∂θ_j) u (constrained rows zero).
+        Collective."""
         y = self.K.createVecLeft() if y is None else y
-        if self.linear_in_E:
+        if name == "E" and self.linear_in_E:
             self.K_j[j].mult(u, y)
             return y
+        self._param(name)
         sub = self.scene.subdomains[j]
         set_piecewise(self.forms.chi, self.meshdata.cell_tags, {sub.tag: 1.0})
-        L, ufn = self._dK_action()
+        L, ufn = self._dK_action(name)
         ufn.x.array[:u.getLocalSize()] = u.getArray(readonly=True)
         ufn.x.scatter_forward()
         t = dolfinx.fem.petsc.assemble_vector(L)  # ghosted (y need not be)
@@ -800,11 +845,13 @@ class ForwardProblem:
         t.destroy()
         return y
 
-    def _dK_action(self) -> tuple[dolfinx.fem.Form, dolfinx.fem.Function]:
-        if "_dK" not in self._sens_forms:
+    def _dK_action(self, name: str = "E") -> tuple[dolfinx.fem.Form, dolfinx.fem.Function]:
+        key = f"_dK_{name}"
+        if key not in self._sens_forms:
             ufn = dolfinx.fem.Function(self.W)
-            self._sens_forms["_dK"] = (compat.form(ufl.action(self.forms.dadE, ufn)), ufn)
-        return self._sens_forms["_dK"]
+            da = ufl.derivative(self.forms.a, self.forms.params[name], self.forms.chi)
+            self._sens_forms[key] = (compat.form(ufl.action(da, ufn)), ufn)
+        return self._sens_forms[key]
 
     def sensitivities(self, name: str, u: PETSc.Vec, lam: PETSc.Vec) -> np.ndarray:
         """λᵀ (∂K/∂θ_j) u for the parameter θ = ``name`` and every subdomain j (scene order):

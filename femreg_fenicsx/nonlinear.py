@@ -363,17 +363,20 @@ class HyperelasticProblem(ForwardProblem):
             self._nullspace.remove(x)
         return x
 
-    def dK_u(self, j: int, u: PETSc.Vec, y: PETSc.Vec | None = None) -> PETSc.Vec:
-        """y = ∂R/∂E_j at the last state (``u`` is the state :meth:`state` returned; R is
-        evaluated at its pinned original). Collective."""
+    def dK_u(self, j: int, u: PETSc.Vec, y: PETSc.Vec | None = None, *,
+             name: str = "E") -> PETSc.Vec:
+        """y = ∂R/∂θ_j at the last state, θ = ``name`` (``u`` is the state :meth:`state`
+        returned; R is evaluated at its pinned original). Collective."""
         y = self.K.createVecLeft() if y is None else y
+        self._param(name)
         sub = self.scene.subdomains[j]
         set_piecewise(self.forms.chi, self.meshdata.cell_tags, {sub.tag: 1.0})
-        if "_dR" not in self._sens_forms:
-            self._sens_forms["_dR"] = compat.form(ufl.derivative(self._R_form, self.forms.E,
-                                                                 self.forms.chi))
+        key = f"_dR_{name}"
+        if key not in self._sens_forms:
+            self._sens_forms[key] = compat.form(ufl.derivative(
+                self._R_form, self.forms.params[name], self.forms.chi))
         self._set_u(self._state)
-        t = dolfinx.fem.petsc.assemble_vector(self._sens_forms["_dR"])  # ghosted
+        t = dolfinx.fem.petsc.assemble_vector(self._sens_forms[key])  # ghosted
         t.ghostUpdate(addv=PETSc.InsertMode.ADD, mode=PETSc.ScatterMode.REVERSE)
         if self.bcs:
             dolfinx.fem.petsc.set_bc(t, self.bcs)

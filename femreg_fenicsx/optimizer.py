@@ -95,6 +95,10 @@ class EstimateOptions:
     force_basis: str = "nodal"
     force_degree: int = 4
     noise_fraction: float = 0.0
+    #: bounds of parameter controls (``ReducedFunctional(parameters=...)``) by parameter
+    #: name; a parameter not listed is unbounded
+    parameter_bounds: dict[str, tuple[float | None, float | None]] = dataclasses.field(
+        default_factory=lambda: {"nu": (0.01, 0.4999)})
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -135,6 +139,20 @@ class EstimateOptions:
             if not (is_real(v) and v > 0 and math.isfinite(v)):
                 raise SceneError(f"{name} = {v!r}, expected a positive number")
             setattr(self, name, float(v))
+        if not isinstance(self.parameter_bounds, dict):
+            raise SceneError(f"parameter_bounds = {self.parameter_bounds!r}, expected a dict "
+                             "name → (lower, upper)")
+        for name, b in self.parameter_bounds.items():
+            ok = (isinstance(b, tuple | list) and len(b) == 2
+                  and all(v is None or (is_real(v) and math.isfinite(v)) for v in b))
+            if ok and None not in b:
+                ok = b[0] < b[1]
+            if not ok:
+                raise SceneError(f"parameter_bounds[{name!r}] = {b!r}, expected (lower, upper) "
+                                 "with lower < upper, each a finite number or None")
+        self.parameter_bounds = {k: (None if b[0] is None else float(b[0]),
+                                     None if b[1] is None else float(b[1]))
+                                 for k, b in self.parameter_bounds.items()}
         if not isinstance(self.two_trial, bool | np.bool_):
             raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
         self.two_trial = bool(self.two_trial)
@@ -162,6 +180,13 @@ class EstimationResult:
     #: the estimate's own discretization error, from :func:`discretization_check` (None:
     #: not run)
     discretization_check: dict[str, Any] | None = None
+    #: the parameter controls at the end, ``{"nu[core]": value}`` (empty: none asked for)
+    parameters: dict[str, float] = dataclasses.field(default_factory=dict)
+    #: their linearized standard deviations, forces profiled out (a force basis only)
+    parameter_std: dict[str, float] | None = None
+    #: correlations between the material controls ("ln E[name]", "nu[core]", ...) above
+    #: ``CORRELATION_LIMIT`` in size, forces profiled out (a force basis only)
+    correlations: dict[str, float] | None = None
 
     @property
     def trusted(self) -> bool:
@@ -183,12 +208,16 @@ class _Stop(Exception):
 
 # --- initial forces ---------------------------------------------------------------------------
 
-def initial_forces(rf: ReducedFunctional, E: np.ndarray | None = None) -> np.ndarray:
+def initial_forces(rf: ReducedFunctional, E: np.ndarray | None = None,
+                   theta: np.ndarray | None = None) -> np.ndarray:
     """The paper's initial guess: reactions of a Dirichlet solve that moves every force node
-    onto its target. Uses the free E ``E`` (default: the scene's). Collective."""
+    onto its target. Uses the free E ``E`` (default: the scene's) and the parameter
+    controls ``theta`` (default: their initial values). Collective."""
     fp = rf.fp
     x_E = rf.initial_controls()[rf.E_slice] if E is None else np.asarray(E, float)
-    E_full, _ = rf.split(rf.join(x_E, np.zeros(rf.n_F)))
+    x = rf.join(x_E, np.zeros(rf.n_F), theta=theta)
+    E_full, _ = rf.split(x)
+    rf.set_parameters(x[rf.theta_slice])
     fp.set_E(E_full)
     prescribed = {}
     for bnd in fp.scene.boundaries_with("force"):
@@ -361,6 +390,10 @@ def _fingerprint(rf: ReducedFunctional, opts: EstimateOptions) -> dict[str, Any]
         else:  # a distance map
             targets[name] = [list(np.shape(t.values)), *moments(np.reshape(t.values, (-1, 3)))]
     options = {k: v for k, v in dataclasses.asdict(opts).items() if k != "max_iterations"}
+    if rf.n_theta:  # which parameters are controls belongs to the problem
+        options["parameter_controls"] = rf.theta_names
+    else:
+        options.pop("parameter_bounds")
     scene = fp.scene
     return {
         "scene": digest(scene.name, [dataclasses.asdict(sd) for sd in scene.subdomains],
@@ -385,6 +418,27 @@ def _same(a: Any, b: Any, tol: float = 1e-7) -> bool:
 
 # --- scaled variables -------------------------------------------------------------------------
 
+def _theta_to_z(name: str, v: np.ndarray | float, s: np.ndarray | float) -> np.ndarray:
+    """Scaled optimizer variable of a parameter control: ν as τ = ln((1 + ν)/(1 − 2ν)) =
+    ln(3K/2G) (the bulk-to-shear ratio: the incompressible limit is at τ → ∞, not a step of
+    0.2 away), any other parameter as θ / s (s: its starting magnitude)."""
+    v = np.asarray(v, dtype=float)
+    return np.log((1 + v) / (1 - 2 * v)) if name == "nu" else v / s
+
+
+def _theta_of_z(name: str, z: np.ndarray | float, s: np.ndarray | float) -> np.ndarray:
+    z = np.asarray(z, dtype=float)
+    if name == "nu":
+        e = np.exp(np.minimum(z, 700.0))
+        return (e - 1) / (1 + 2 * e)
+    return z * s
+
+
+def _dtheta_dz(name: str, v: np.ndarray | float, s: np.ndarray | float) -> np.ndarray:
+    v = np.asarray(v, dtype=float)
+    return (1 + v) * (1 - 2 * v) / 3 if name == "nu" else np.asarray(s, dtype=float) + 0 * v
+
+
 class _Variables:
     """Map between controls x = [E, f, c] and the optimizer variables z of a block.
 
@@ -398,19 +452,22 @@ class _Variables:
 
     def __init__(self, rf: ReducedFunctional, block: str, scaled: bool, s_f: float,
                  s_c: float, dtn: DirichletToNeumann | None = None,
-                 basis: np.ndarray | None = None) -> None:
+                 basis: np.ndarray | None = None, s_theta: np.ndarray | None = None) -> None:
         self.rf, self.block, self.scaled, self.dtn = rf, block, scaled, dtn
         self.basis = basis if dtn is not None else None
         self.s_f, self.s_c = s_f, s_c
+        self.s_theta = np.ones(rf.n_theta) if s_theta is None else np.asarray(s_theta, float)
         self.has_E = block in ("E", "EF") and rf.n_E > 0
         self.has_F = block in ("F", "EF") and rf.n_F > 0
         self.has_c = block in ("F", "EF") and rf.n_c > 0
+        self.has_theta = block in ("E", "EF") and rf.n_theta > 0
         n_f = (self.basis.shape[1] if self.basis is not None else rf.n_F) if self.has_F else 0
         n_e = rf.n_E if self.has_E else 0
         self.zE = slice(0, n_e)
         self.zF = slice(n_e, n_e + n_f)
         self.zc = slice(n_e + n_f, n_e + n_f + (rf.n_c if self.has_c else 0))
-        self.size = self.zc.stop
+        self.zT = slice(self.zc.stop, self.zc.stop + (rf.n_theta if self.has_theta else 0))
+        self.size = self.zT.stop
 
     def z_of(self, x: np.ndarray) -> np.ndarray:
         rf, z = self.rf, np.zeros(self.size)
@@ -426,6 +483,10 @@ class _Variables:
         if self.has_c:
             c = x[rf.c_slice]
             z[self.zc] = c / self.s_c if self.scaled else c
+        if self.has_theta:
+            t = x[rf.theta_slice]
+            z[self.zT] = ([_theta_to_z(n, v, s) for (n, _), v, s in
+                           zip(rf.theta, t, self.s_theta)] if self.scaled else t)
         return z
 
     def x_of(self, z: np.ndarray, x_base: np.ndarray) -> np.ndarray:
@@ -440,6 +501,10 @@ class _Variables:
             x[rf.F_slice] = self.dtn.apply(w) if self.dtn is not None else w
         if self.has_c:
             x[rf.c_slice] = z[self.zc] * self.s_c if self.scaled else z[self.zc]
+        if self.has_theta:
+            x[rf.theta_slice] = ([_theta_of_z(n, v, s) for (n, _), v, s in
+                                  zip(rf.theta, z[self.zT], self.s_theta)]
+                                 if self.scaled else z[self.zT])
         return x
 
     def grad_z(self, x: np.ndarray, gx: np.ndarray) -> np.ndarray:
@@ -457,12 +522,25 @@ class _Variables:
         if self.has_c:
             gc = gx[rf.c_slice]
             g[self.zc] = gc * self.s_c if self.scaled else gc
+        if self.has_theta:
+            gt = gx[rf.theta_slice]
+            g[self.zT] = ([gk * _dtheta_dz(n, v, s) for (n, _), gk, v, s in
+                           zip(rf.theta, gt, x[rf.theta_slice], self.s_theta)]
+                          if self.scaled else gt)
         return g
 
-    def bounds(self, E_min: float) -> list[tuple[float | None, float | None]]:
+    def bounds(self, E_min: float, parameter_bounds: dict[str, tuple[float | None, float | None]]
+               ) -> list[tuple[float | None, float | None]]:
         lo = math.log(E_min) if self.scaled else E_min
-        return [(lo, None)] * (self.zE.stop - self.zE.start) + \
-            [(None, None)] * (self.size - self.zE.stop)
+        out = [(lo, None)] * (self.zE.stop - self.zE.start) + \
+            [(None, None)] * (self.zT.start - self.zE.stop)
+        if self.has_theta:
+            for (name, _), s in zip(self.rf.theta, self.s_theta):
+                b = parameter_bounds.get(name, (None, None))
+                out.append(tuple(None if v is None else
+                                 (float(_theta_to_z(name, v, s)) if self.scaled else v)
+                                 for v in b))
+        return out
 
 
 # --- the driver -------------------------------------------------------------------------------
@@ -521,12 +599,16 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
             x = x_start
         elif trial == 0 and x0 is not None:
             x = np.asarray(x0, dtype=float).copy()
+            if x.shape != (rf.size,):
+                raise SceneError(f"estimate: x0 has shape {x.shape}, expected ({rf.size},) "
+                                 f"(layout: {rf.layout(with_node_ids=False)})")
         else:
             E_init = None if trial == 0 else x[rf.E_slice]
-            f0 = (initial_forces(rf, E_init) if opts.initial_forces == "dirichlet"
+            theta = None if trial == 0 else x[rf.theta_slice]
+            f0 = (initial_forces(rf, E_init, theta) if opts.initial_forces == "dirichlet"
                   else np.zeros(rf.n_F))
             E0 = rf.initial_controls()[rf.E_slice] if E_init is None else E_init
-            x = rf.join(E0, f0)
+            x = rf.join(E0, f0, theta=theta)
         x, reason, prof = _one_trial(rf, opts, x, trial, rec, counter, t_start, E_min, trials,
                                      on_iteration)
         trials.append({"trial": trial + 1, "E": _E_dict(rf, x), "iterations":
@@ -535,16 +617,26 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     ev = rf.evaluate(x)
     E_all, _ = rf.split(x)
     E = {s.name: float(e) for s, e in zip(rf.fp.scene.subdomains, E_all)}
-    lnE_std = None
+    lnE_std = parameter_std = correlations = None
     if prof is not None:
         lnE_std = {name: float(v) for name, v in zip(rf.E_names, prof.std(ev.rms))}
-    warnings = trust_warnings(rf, x, reason, ev.rms, E_min, lnE_std)
+        if rf.n_theta:
+            parameter_std = {name: float(v)
+                             for name, v in zip(rf.theta_names, prof.theta_std(ev.rms))}
+        labels = [f"ln E[{n}]" for n in rf.E_names] + rf.theta_names
+        C = prof.correlation
+        correlations = {f"{labels[i]} ~ {labels[j]}": float(C[i, j])
+                        for i in range(len(labels)) for j in range(i + 1, len(labels))
+                        if abs(C[i, j]) > CORRELATION_LIMIT}
+    warnings = trust_warnings(rf, x, reason, ev.rms, E_min, lnE_std,
+                              parameter_bounds=opts.parameter_bounds, correlations=correlations)
     for w in warnings:
         log.warning("not trustworthy: %s", w)
     return EstimationResult(
         E=E, E_ratio={k: v / E_ref for k, v in E.items()}, x=x, phi=ev.phi,
         rms_error=ev.rms, iterations=counter["it"], reason=reason, history=rec.records,
-        lnE_std=lnE_std, warnings=warnings,
+        lnE_std=lnE_std, warnings=warnings, parameters=rf.parameters_of(x),
+        parameter_std=parameter_std, correlations=correlations,
         timings={"total_s": counter["elapsed0"] + time.perf_counter() - t_start,
                  **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,
                  "adjoint_solves": rf.n_adjoint},
@@ -555,16 +647,23 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
 UNIDENTIFIABLE_STD = 0.5
 #: E / E_ref beyond this (or below its inverse) is not a material the data determined
 E_RATIO_LIMIT = 1e6
+#: two material controls correlated beyond this (forces profiled out): only a combination
+#: of them is determined (e.g. E and ν of a uniformly compressed core: its bulk modulus)
+CORRELATION_LIMIT = 0.98
 
 
 def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float,
-                   E_min: float, lnE_std: dict[str, float] | None = None) -> list[str]:
+                   E_min: float, lnE_std: dict[str, float] | None = None, *,
+                   parameter_bounds: dict[str, tuple[float | None, float | None]] | None = None,
+                   correlations: dict[str, float] | None = None) -> list[str]:
     """Why an estimate at ``x`` is not to be trusted, each with the number that shows it:
     it did not converge; an E sits at its lower bound or beyond ``E_RATIO_LIMIT`` from the
     reference; the final RMS surface distance exceeds the moving surfaces' mean edge length
     (the targets were not reached: wrong units, a wrong or swapped target, a load the
     forces cannot produce); an E has a relative standard deviation above
-    ``UNIDENTIFIABLE_STD``. Collective (the same list on every rank)."""
+    ``UNIDENTIFIABLE_STD``; a parameter control sits at one of its ``parameter_bounds``;
+    two material controls are correlated beyond ``CORRELATION_LIMIT`` (``correlations``).
+    Collective (the same list on every rank)."""
     out: list[str] = []
     if reason != "converged":
         out.append(f"the optimizer stopped on {reason!r}, not on the convergence test")
@@ -576,6 +675,14 @@ def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float
         elif not (1 / E_RATIO_LIMIT < e / E_ref < E_RATIO_LIMIT):
             out.append(f"E[{name}] / E_ref = {e / E_ref:.3g} is beyond {E_RATIO_LIMIT:g}: "
                        "the data do not determine it")
+    for (pname, _), label, v in zip(rf.theta, rf.theta_names, x[rf.theta_slice]):
+        for side, b in zip(("lower", "upper"), (parameter_bounds or {}).get(pname, (None, None))):
+            if b is not None and abs(v - b) <= 1e-6 * max(abs(b), 1e-3):
+                out.append(f"{label} = {v:.6g} is at its {side} bound {b:g} (parameter_bounds)")
+    for pair, c in (correlations or {}).items():
+        out.append(f"{pair} are correlated {c:+.3f} (forces profiled out): the data determine "
+                   "a combination of them, not each (fix one, or add data that separates "
+                   "them)")
     h = _mean_edge(rf)
     if rms > h:
         out.append(f"the final RMS surface distance {rms:.4g} exceeds the moving surfaces' "
@@ -607,7 +714,7 @@ def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:
 
 def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
                dtn: DirichletToNeumann | None, s_f: float, s_len: float,
-               basis: np.ndarray | None = None) -> bool:
+               basis: np.ndarray | None = None, s_theta: np.ndarray | None = None) -> bool:
     """The stopping rule (see the module docstring)."""
     gE, gF = g[rf.E_slice], g[rf.F_slice]
     f = x[rf.F_slice]
@@ -627,8 +734,24 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
     if opts.stopping == "scaled" and rf.n_c:  # translations: Hessian ≈ N_vertices / 3
         n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
         f_ok = f_ok and np.max(np.abs(g[rf.c_slice])) * 3.0 / n_v < opts.f_step_tol * s_len
-    if rf.n_E == 0 or not f_ok:
-        return bool(f_ok)
+    if not f_ok:
+        return False
+    if rf.n_theta:  # parameter controls: their Gauss–Newton step relative to their scale
+        s_t = np.ones(rf.n_theta) if s_theta is None else s_theta
+        # steps in the scaled variables (τ for ν, θ / s for the rest)
+        steps_t = rf.parameter_gauss_newton_steps(x, np.array(
+            [float(_dtheta_dz(n, v, s)) for (n, _), v, s in zip(rf.theta, x[rf.theta_slice], s_t)]))
+        gt = g[rf.theta_slice]
+        for k, ((name, _), v) in enumerate(zip(rf.theta, x[rf.theta_slice])):
+            lo, hi = opts.parameter_bounds.get(name, (None, None))
+            tol_b = 1e-6 * max(abs(v), 1e-3)
+            if (lo is not None and v - lo <= tol_b and gt[k] > 0) or \
+                    (hi is not None and hi - v <= tol_b and gt[k] < 0):
+                steps_t[k] = 0.0  # held by its bound (a trust warning says so)
+        if not np.all(steps_t < opts.lnE_step_tol):
+            return False
+    if rf.n_E == 0:
+        return True
     if opts.stopping == "paper":
         return bool(np.linalg.norm(gE) < opts.e_gradient_tol * np.linalg.norm(x[rf.E_slice]))
     steps, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
@@ -674,10 +797,14 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     # matches that of one force-node displacement component
     n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
     s_c = (s_f if dtn is not None else s_len) * math.sqrt(3.0 / max(n_v, 1))
+    # parameter controls in units of their starting values (1 where that is 0)
+    t0 = np.abs(x[rf.theta_slice])
+    s_theta = np.where(t0 > 0, t0, 1.0)
     if opts.mode == "joint":
         blocks = ["EF"]
     else:
-        blocks = [b for b in ("F", "E") if (b == "F" and rf.n_F) or (b == "E" and rf.n_E)]
+        blocks = [b for b in ("F", "E")
+                  if (b == "F" and rf.n_F) or (b == "E" and (rf.n_E or rf.n_theta))]
 
     comm = rf.fp.comm
 
@@ -691,6 +818,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
              "grad_F_norm": float(np.linalg.norm(g[rf.F_slice])),
              "F_norm": float(np.linalg.norm(xk[rf.F_slice])),
              "E": E, "E_ratio": {k: v / E_ref for k, v in E.items()},
+             **({"parameters": rf.parameters_of(xk)} if rf.n_theta else {}),
              "rms_error": rf.rms(xk),  # wall time of rank 0, the same on every rank:
              "wall_s": comm.bcast(counter["elapsed0"] + time.perf_counter() - t_start, root=0)}
         rec.add(r, xk, {"trial": trial, "elapsed": r["wall_s"],
@@ -702,7 +830,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             on_iteration(r)
 
     def run_block(block: str, x_base: np.ndarray, maxiter: int) -> tuple[np.ndarray, int, str]:
-        var = _Variables(rf, block, scaled, s_f, s_c, dtn, basis)
+        var = _Variables(rf, block, scaled, s_f, s_c, dtn, basis, s_theta)
         state = {"x": x_base.copy(), "n": 0}
 
         def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
@@ -723,14 +851,15 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             xk = var.x_of(zk, x_base)
             state["x"], state["n"] = xk, state["n"] + 1
             record(xk, block)
-            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len, basis):
+            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len, basis, s_theta):
                 raise _Stop("converged")
             if counter["it"] >= opts.max_iterations:
                 raise _Stop("max_iterations")
 
         try:
             res = scipy.optimize.minimize(
-                fun, var.z_of(x_base), jac=True, method="L-BFGS-B", bounds=var.bounds(E_min),
+                fun, var.z_of(x_base), jac=True, method="L-BFGS-B",
+                bounds=var.bounds(E_min, opts.parameter_bounds),
                 callback=callback,
                 options={"maxiter": maxiter, "maxcor": opts.maxcor, "ftol": 0.0, "gtol": 0.0,
                          "maxls": 50, "maxfun": 20 * maxiter + 50})
@@ -749,7 +878,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         nonlocal x
         if not (rec.records and rec.records[-1]["trial"] == trial + 1):
             record(x, "initial", advance=False)  # the starting point of a trial
-        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len, basis):
+        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len, basis, s_theta):
             return x, "converged"
         stalls = 0
         while True:
@@ -771,7 +900,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     try:
         x, reason = _loop()
         # the profiled Gauss–Newton model at the end: the uncertainty of ln E (basis only)
-        prof = profile(x) if profile is not None and rf.n_E else None
+        prof = profile(x) if profile is not None and (rf.n_E or rf.n_theta) else None
         return x, reason, prof
     finally:
         if dtn is not None:
@@ -835,11 +964,21 @@ def discretization_check(rf: ReducedFunctional, x: np.ndarray, *, element: str |
     hi = forward_problem(scene, fp.meshdata, discretization=kind, solver=fp.solver,
                          reuse=fp.reuse, options_prefix="femreg_check_")
     try:
-        rf_hi = ReducedFunctional(hi, rf.targets, rigid_controls=rf.rigid_controls)
+        controls: dict[str, list[str]] = {}
+        if rf.n_theta:  # start from x's parameter controls, and estimate them again
+            rf.set_parameters(x[rf.theta_slice])
+            for name, j in rf.theta:
+                controls.setdefault(name, []).append(fp.scene.subdomains[j].name)
+            for name in controls:
+                hi.set_parameter(name, fp.parameter(name))
+        rf_hi = ReducedFunctional(hi, rf.targets, rigid_controls=rf.rigid_controls,
+                                  parameters=controls)
         res = estimate(rf_hi, options)
         E_hi, _ = rf_hi.split(res.x)
         change = {s.name: float(E_hi[i] / E_lo[i] - 1.0)
                   for i, s in enumerate(fp.scene.subdomains) if not s.reference}
+        change.update({name: float(v / x[rf.theta_slice][k] - 1.0) for k, (name, v)
+                       in enumerate(res.parameters.items()) if x[rf.theta_slice][k] != 0})
         return {"element": kind, "dofs": hi.dofs, "E": res.E, "relative_change": change,
                 "iterations": res.iterations, "reason": res.reason,
                 "seconds": time.perf_counter() - t0}

@@ -3,7 +3,7 @@
 Controls are one global numpy vector, identical on every rank (so scipy can run
 redundantly on each rank)::
 
-    x = [E_1, …, E_m,  f_1x, f_1y, f_1z,  f_2x, …,  c_1, …, c_6]
+    x = [E_1, …, E_m,  f_1x, f_1y, f_1z,  f_2x, …,  c_1, …, c_6,  θ_1, …, θ_k]
 
 * ``E_i``: Young's moduli of the *free* subdomains, in scene order
   (:attr:`ReducedFunctional.E_names`); the reference subdomain's E is not a control.
@@ -14,6 +14,10 @@ redundantly on each rank)::
   rotations about x, y, z about the mesh centroid scaled by the RMS radius L (c = L θ).
   Rotations are off by default: for round shapes Φ hardly sees them (a rotated sphere is
   the same sphere), so they are nearly unidentifiable and let the forces drift.
+* ``θ`` (only when asked for with ``parameters=``): further parameters of the law as
+  controls, e.g. ``{"nu": ["core"]}`` for the core's Poisson ratio or a user law's fibre
+  stiffness ``{"k_f": ["shell"]}``, in the order given (:attr:`ReducedFunctional.theta_names`,
+  ``"nu[core]"``). ∂Φ/∂θ_j = −λᵀ (∂K/∂θ_j) u with the same adjoint λ.
 
 Gradient (K symmetric, one adjoint solve on the forward's factorization):
 ``K λ = g`` with g = ∂Φ/∂u at the moving-surface vertices; then
@@ -112,17 +116,26 @@ class ProfiledLnE:
     """:meth:`ReducedFunctional.profiled_lnE`: the Gauss–Newton model of ln E with the
     forces profiled out. ``step`` and ``inverse_curvature`` ((H⁻¹)_jj) have one entry per
     free subdomain; ``hessian`` (JᵀJ), ``gradient`` (the adjoint gradient) and ``jtr`` (Jᵀr)
-    are the joint model's, in the variables [ln E, force coefficients, c]."""
+    are the joint model's, in the variables [ln E, force coefficients, c, θ]."""
 
     step: np.ndarray
     inverse_curvature: np.ndarray
     hessian: np.ndarray
     gradient: np.ndarray
     jtr: np.ndarray
+    #: (H⁻¹)_kk of the parameter controls θ (in their own units), the forces profiled out
+    theta_inverse_curvature: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0))
+    #: correlations of [ln E (free subdomains), θ] from H⁻¹, the forces profiled out
+    correlation: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
 
     def std(self, sigma: float) -> np.ndarray:
         """Linearized standard deviation of ln E for residuals of standard deviation σ."""
         return sigma * np.sqrt(np.maximum(self.inverse_curvature, 0.0))
+
+    def theta_std(self, sigma: float) -> np.ndarray:
+        """Linearized standard deviation of each parameter control θ (its own units)."""
+        return sigma * np.sqrt(np.maximum(self.theta_inverse_curvature, 0.0))
 
 
 class ReducedFunctional:
@@ -135,7 +148,8 @@ class ReducedFunctional:
 
     def __init__(self, forward: ForwardProblem,
                  targets: Mapping[str, TargetSurface | DistanceMap], *,
-                 rigid_controls: str = "translations") -> None:
+                 rigid_controls: str = "translations",
+                 parameters: Mapping[str, object] | None = None) -> None:
         check_targets(list(forward.surfaces), targets)
         check_target_placement({name: (nodes.coords, forward.surface_triangles(name))
                                 for name, nodes in forward.surfaces.items()}, targets)
@@ -155,6 +169,10 @@ class ReducedFunctional:
         if self.n_F == 0 and self.n_E == 0:
             raise SceneError("reduced functional: the scene has no controls")
         self.force_node_ids = forward.forces.node_ids
+        self.theta = self._parameter_controls(parameters or {})
+        self.theta_names = [f"{name}[{subs[j].name}]" for name, j in self.theta]
+        self.n_theta = len(self.theta)
+        self._theta0 = self._current_theta()
         self._Qf = forward.force_rigid_basis() if forward.floating else None
         fixed = forward.fixed_blocks
         self._fixed_owned = fixed[fixed < forward.V.dofmap.index_map.size_local]
@@ -165,13 +183,60 @@ class ReducedFunctional:
         self.n_adjoint = 0
 
     # --- layout ---------------------------------------------------------------------------------
+    def _parameter_controls(self, parameters: Mapping[str, object]) -> list[tuple[str, int]]:
+        fp = self.fp
+        subs = [s.name for s in fp.scene.subdomains]
+        if not isinstance(parameters, Mapping):
+            raise SceneError(f"parameters = {parameters!r}: expected a mapping parameter name "
+                             "→ list of subdomain names, e.g. {'nu': ['core']}")
+        out: list[tuple[str, int]] = []
+        for name, names in parameters.items():
+            if name == "E":
+                raise SceneError("parameters: E is always a control (of every subdomain but "
+                                 "the reference); list other parameters of the law here")
+            if name not in fp.parameter_names:
+                raise SceneError(f"parameters: {name!r} is not a parameter of the law, "
+                                 f"expected one of {sorted(set(fp.parameter_names) - {'E'})}")
+            if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+                raise SceneError(f"parameters[{name!r}] = {names!r}: expected a list of "
+                                 f"subdomain names out of {subs}")
+            for sub in names:
+                if sub not in subs:
+                    raise SceneError(f"parameters[{name!r}]: unknown subdomain {sub!r}, "
+                                     f"expected one of {subs}")
+                if (name, subs.index(sub)) in out:
+                    raise SceneError(f"parameters[{name!r}]: subdomain {sub!r} given twice")
+                out.append((name, subs.index(sub)))
+        return out
+
+    def _current_theta(self) -> np.ndarray:
+        values = {name: self.fp.parameter(name) for name in dict.fromkeys(n for n, _ in self.theta)}
+        return np.array([values[name][j] for name, j in self.theta], dtype=float)
+
+    def set_parameters(self, theta: np.ndarray) -> None:
+        """Give the forward problem the parameter controls θ (reassembling K only for the
+        parameters that changed). Collective."""
+        theta = np.asarray(theta, dtype=float)
+        for name in dict.fromkeys(n for n, _ in self.theta):
+            vals = self.fp.parameter(name)
+            new = vals.copy()
+            for k, (n, j) in enumerate(self.theta):
+                if n == name:
+                    new[j] = theta[k]
+            if not np.array_equal(new, vals):
+                self.fp.set_parameter(name, new)
+
     @property
     def size(self) -> int:
-        return self.n_E + self.n_F + self.n_c
+        return self.n_E + self.n_F + self.n_c + self.n_theta
 
     @property
     def c_slice(self) -> slice:
-        return slice(self.n_E + self.n_F, self.size)
+        return slice(self.n_E + self.n_F, self.n_E + self.n_F + self.n_c)
+
+    @property
+    def theta_slice(self) -> slice:
+        return slice(self.n_E + self.n_F + self.n_c, self.size)
 
     @property
     def E_slice(self) -> slice:
@@ -187,13 +252,23 @@ class ReducedFunctional:
         return {"E": {"slice": [0, self.n_E], "subdomains": self.E_names},
                 "F": {"slice": [self.n_E, self.n_E + self.n_F], "node_ids": ids,
                       "components": "xyz per node, nodes in node-id order"},
-                "c": {"slice": [self.n_E + self.n_F, self.size],
-                      "modes": ["tx", "ty", "tz", "L*rx", "L*ry", "L*rz"][:self.n_c]}}
+                "c": {"slice": [self.c_slice.start, self.c_slice.stop],
+                      "modes": ["tx", "ty", "tz", "L*rx", "L*ry", "L*rz"][:self.n_c]},
+                "theta": {"slice": [self.theta_slice.start, self.size],
+                          "parameters": self.theta_names}}
 
-    def join(self, E_free: np.ndarray, f: np.ndarray, c: np.ndarray | None = None) -> np.ndarray:
-        """Control vector from free moduli, forces and (floating) rigid coefficients."""
+    def join(self, E_free: np.ndarray, f: np.ndarray, c: np.ndarray | None = None,
+             theta: np.ndarray | None = None) -> np.ndarray:
+        """Control vector from free moduli, forces, (floating) rigid coefficients and the
+        parameter controls (default: their initial values)."""
         c = np.zeros(self.n_c) if c is None else np.asarray(c, float).ravel()
-        return np.concatenate([np.asarray(E_free, float).ravel(), np.asarray(f, float).ravel(), c])
+        theta = self._theta0 if theta is None else np.asarray(theta, float).ravel()
+        return np.concatenate([np.asarray(E_free, float).ravel(), np.asarray(f, float).ravel(),
+                               c, theta])
+
+    def parameters_of(self, x: np.ndarray) -> dict[str, float]:
+        """The parameter controls at x, ``{"nu[core]": value, …}``."""
+        return {k: float(v) for k, v in zip(self.theta_names, np.asarray(x)[self.theta_slice])}
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(E of all subdomains in scene order, nodal forces)."""
@@ -282,6 +357,8 @@ class ReducedFunctional:
                 and self._last_version == self.fp.version):
             return self._last
         E, f = self.split(x)
+        if self.n_theta:
+            self.set_parameters(x[self.theta_slice])
         if not np.array_equal(E, self.fp.E):
             self.fp.set_E(E)
         fp = self.fp
@@ -339,6 +416,9 @@ class ReducedFunctional:
             grad[self.E_slice] = -fp.sensitivities("E", ev.u, lam)[self._free]
         if self.n_F:
             grad[self.F_slice] = self.project_forces(fp.force_gradient(lam))
+        if self.n_theta:
+            sens = {name: fp.sensitivities(name, ev.u, lam) for name in dict.fromkeys(n for n, _ in self.theta)}
+            grad[self.theta_slice] = [-sens[name][j] for name, j in self.theta]
         lam.destroy()
         self._last_grad = (x.copy(), grad)
         return grad.copy()
@@ -364,31 +444,48 @@ class ReducedFunctional:
         stationarity: 1e-4 means E would change by about 0.01 %. ``with_curvature`` also
         returns the Gauss–Newton curvatures Σ_v |(∂d/∂p) ∂u_v/∂ln E_j|². Collective.
         """
-        ev = self.evaluate(x)
-        grad = self.gradient(x)
-        fp = self.fp
         E, _ = self.split(x)
-        steps = np.zeros(self.n_E)
-        curv = np.zeros(self.n_E)
+        grad = self.gradient(x)
+        curv = self._gn_curvatures(x, [("E", int(j), float(E[j])) for j in self._free])
+        g = E[self._free] * grad[self.E_slice]
+        steps = np.where(curv > 0, np.abs(g) / np.where(curv > 0, curv, 1.0), np.inf)
+        return (steps, curv) if with_curvature else steps
+
+    def parameter_gauss_newton_steps(self, x: np.ndarray, scales: np.ndarray) -> np.ndarray:
+        """Gauss–Newton estimate of the step of each parameter control θ_k (F held fixed) in
+        units of ``scales[k]``: |s_k ∂Φ/∂θ_k| / (s_k² Σ_v |(∂d/∂p) ∂u_v/∂θ_k|²) with
+        ∂u/∂θ_k = −K⁺ (∂K/∂θ_k) u. Collective."""
+        scales = np.asarray(scales, dtype=float)
+        grad = self.gradient(x)[self.theta_slice]
+        curv = self._gn_curvatures(x, [(name, j, float(s)) for (name, j), s
+                                       in zip(self.theta, scales)])
+        g = scales * grad
+        return np.where(curv > 0, np.abs(g) / np.where(curv > 0, curv, 1.0), np.inf)
+
+    def _gn_curvatures(self, x: np.ndarray, directions: list[tuple[str, int, float]]
+                       ) -> np.ndarray:
+        """Σ_v |(∂d/∂p) ∂u_v/∂(s θ_j)|² for each (parameter θ, subdomain j, scale s), one
+        re-solve each on the kept factorization. Collective."""
+        ev = self.evaluate(x)
+        fp = self.fp
         uarr = fp.vertex_values(ev.u).reshape(-1, 3)
         jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks],
                                        self.targets[name]) for name, nodes in fp.surfaces.items()}
+        curv = np.zeros(len(directions))
         y = fp.K.createVecLeft()
-        for k, j in enumerate(self._free):
-            fp.dK_u(j, ev.u, y)
-            y.scale(-E[j])
+        for k, (name, j, scale) in enumerate(directions):
+            fp.dK_u(j, ev.u, y, name=name)
+            y.scale(-scale)
             du = fp.tangent_solve(y)
             darr = fp.vertex_values(du).reshape(-1, 3)
             h_local = 0.0
-            for name, nodes in fp.surfaces.items():
-                r = np.einsum("nij,nj->ni", jac[name], darr[nodes.blocks])
+            for sname, nodes in fp.surfaces.items():
+                r = np.einsum("nij,nj->ni", jac[sname], darr[nodes.blocks])
                 h_local += float(np.sum(r * r))
             du.destroy()
-            h = fp.comm.allreduce(h_local, op=MPI.SUM)
-            curv[k] = h
-            steps[k] = abs(E[j] * grad[k]) / h if h > 0 else np.inf
+            curv[k] = fp.comm.allreduce(h_local, op=MPI.SUM)
         y.destroy()
-        return (steps, curv) if with_curvature else steps
+        return curv
 
     def profiled_lnE(self, x: np.ndarray, force_directions: np.ndarray) -> ProfiledLnE:
         """Gauss–Newton step and curvature of ln E with the forces profiled out.
@@ -441,18 +538,32 @@ class ReducedFunctional:
             du.destroy()
         for mode in self._R:
             add_column(mode)
+        y = fp.K.createVecLeft()
+        for name, j in self.theta:  # parameter controls, in their own units
+            fp.dK_u(j, ev.u, y, name=name)
+            y.scale(-1.0)
+            du = fp.tangent_solve(y)
+            add_column(du)
+            du.destroy()
+        y.destroy()
         J = np.stack(cols, axis=1) if cols else np.zeros((0, 0))
         H = fp.comm.allreduce(J.T @ J, op=MPI.SUM)
         jtr = fp.comm.allreduce(J.T @ r, op=MPI.SUM)
         # the exact (adjoint) gradient in the same variables; Jᵀr equals it where every
         # closest point lies inside a target triangle (a check of J)
         g = np.concatenate([grad[self.E_slice] * x[self.E_slice], D.T @ grad[self.F_slice],
-                            grad[self.c_slice]])
+                            grad[self.c_slice], grad[self.theta_slice]])
         Hinv = np.linalg.pinv(H, rcond=1e-12, hermitian=True)
         step = -Hinv @ g
         n = self.n_E
+        nt = self.n_theta
+        idx = np.r_[np.arange(n), np.arange(len(g) - nt, len(g))]
+        C = Hinv[np.ix_(idx, idx)]
+        d = np.sqrt(np.maximum(np.diag(C), 1e-300))
         return ProfiledLnE(step=step[:n], inverse_curvature=np.diag(Hinv)[:n].copy(),
-                           hessian=H, gradient=g, jtr=jtr)
+                           hessian=H, gradient=g, jtr=jtr,
+                           theta_inverse_curvature=np.diag(Hinv)[len(g) - nt:].copy(),
+                           correlation=C / np.outer(d, d))
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """(Φ, ∇Φ) with one forward and one adjoint solve. Collective."""

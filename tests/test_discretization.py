@@ -230,7 +230,7 @@ def test_every_solve_uses_the_chosen_solver(box_scene, box_mesh):
 
 def test_a_solve_above_the_residual_tolerance_is_an_error(hollow_msh, hollow_md):
     fp = ForwardProblem(hollow_scene(hollow_msh, 0.3), hollow_md, residual_tol=1e-300)
-    with pytest.raises(SolverError, match=r"scene 'hollow_sphere'.*relative residual"):
+    with pytest.raises(SolverError, match=r"scene 'hollow_sphere'.*backward error"):
         fp.solve_forces(fp.pressure_forces(1.0))
     fp.destroy()
 

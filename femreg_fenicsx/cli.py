@@ -260,7 +260,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _options(args: argparse.Namespace) -> Any:
     from femreg_fenicsx.optimizer import EstimateOptions  # noqa: PLC0415
 
-    return EstimateOptions(mode=args.mode, stopping=args.stopping,
+    return EstimateOptions(mode=args.mode, stopping=args.stopping, variables=args.variables,
                            max_iterations=args.max_iterations, two_trial=args.two_trial,
                            block_iterations=args.block_iterations,
                            force_basis=args.force_basis, force_degree=args.force_degree,
@@ -511,6 +511,10 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
     _add_discretization_options(p)
     p.add_argument("--mode", default="joint", choices=["joint", "alternating"])
     p.add_argument("--stopping", default="scaled", choices=["scaled", "paper"])
+    p.add_argument("--variables", default="scaled", choices=["scaled", "raw"],
+                   help="optimizer variables of both modes: ln E and forces as force-node "
+                        "displacements (scaled, default), or E and nodal forces as they are "
+                        "(raw: the paper's alternation)")
     p.add_argument("--max-iterations", type=int, default=300)
     p.add_argument("--block-iterations", type=int, default=5)
     p.add_argument("--two-trial", action="store_true", help="the paper's two-trial scheme")

@@ -99,6 +99,9 @@ class EstimateOptions:
     #: name; a parameter not listed is unbounded
     parameter_bounds: dict[str, tuple[float | None, float | None]] = dataclasses.field(
         default_factory=lambda: {"nu": (0.01, 0.4999)})
+    #: ``"scaled"`` (ln E, forces as force-node displacements over their RMS: both modes)
+    #: or ``"raw"`` (E and nodal forces as they are: the paper's alternation)
+    variables: str = "scaled"
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -110,15 +113,17 @@ class EstimateOptions:
                              "'displacement' or 'force'")
         if self.force_basis not in FORCE_BASES:
             raise SceneError(f"force_basis = {self.force_basis!r}, expected one of {FORCE_BASES}")
-        if self.force_basis == "polynomial" and (self.mode != "joint"
+        if self.variables not in ("scaled", "raw"):
+            raise SceneError(f"variables = {self.variables!r}, expected 'scaled' or 'raw'")
+        if self.force_basis == "polynomial" and (self.variables != "scaled"
                                                  or self.force_variables != "displacement"
                                                  or self.stopping != "scaled"):
-            raise SceneError("force_basis = 'polynomial' needs mode = 'joint', "
+            raise SceneError("force_basis = 'polynomial' needs variables = 'scaled', "
                              "force_variables = 'displacement' (it spans force-node "
                              "displacements) and stopping = 'scaled' (the paper's |dPhi/dF| "
-                             "rule sees gradient components outside the basis), got mode = "
-                             f"{self.mode!r}, force_variables = {self.force_variables!r}, "
-                             f"stopping = {self.stopping!r}")
+                             "rule sees gradient components outside the basis), got variables "
+                             f"= {self.variables!r}, force_variables = "
+                             f"{self.force_variables!r}, stopping = {self.stopping!r}")
         if not is_integer(self.force_degree) or self.force_degree < 0:
             raise SceneError(f"force_degree = {self.force_degree!r}, expected an integer >= 0")
         self.force_degree = int(self.force_degree)
@@ -543,6 +548,33 @@ class _Variables:
         return out
 
 
+class _RememberingDtN:
+    """The Dirichlet-to-Neumann map S of a trial, remembering the last force-node
+    displacements it mapped: ``displacement_of(S w)`` returns that w exactly and without a
+    solve. An alternating run needs it: its F block starts from the forces the previous
+    blocks left, while the forward problem is no longer at the E of S (which
+    :meth:`DirichletToNeumann.displacement_of` needs)."""
+
+    def __init__(self, dtn: DirichletToNeumann, keep: int = 64) -> None:
+        self.dtn, self.keep = dtn, keep
+        self._pairs: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def apply(self, w: np.ndarray) -> np.ndarray:
+        f = self.dtn.apply(w)
+        self._pairs.append((f.copy(), np.array(w, dtype=float, copy=True)))
+        del self._pairs[:-self.keep]
+        return f
+
+    def displacement_of(self, f: np.ndarray) -> np.ndarray:
+        for fk, wk in reversed(self._pairs):
+            if np.array_equal(fk, f):
+                return wk.copy()
+        return self.dtn.displacement_of(f)
+
+    def destroy(self) -> None:
+        self.dtn.destroy()
+
+
 # --- the driver -------------------------------------------------------------------------------
 
 def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
@@ -766,7 +798,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                trials: list[dict[str, Any]],
                on_iteration: Callable[[dict[str, Any]], None] | None
                ) -> tuple[np.ndarray, str, ProfiledLnE | None]:
-    scaled = opts.mode == "joint"
+    scaled = opts.variables == "scaled"
     x_rest = x.copy()
     x_rest[rf.F_slice] = 0.0
     x_rest[rf.c_slice] = 0.0
@@ -776,7 +808,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     if scaled and rf.n_F and opts.force_variables == "displacement":
         E_x, _ = rf.split(x)
         rf.fp.set_E(E_x)
-        dtn = rf.fp.dirichlet_to_neumann()
+        dtn = _RememberingDtN(rf.fp.dirichlet_to_neumann())
         w = dtn.displacement_of(f)
         s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_len
     else:

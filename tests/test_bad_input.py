@@ -344,8 +344,8 @@ def test_swapped_targets(box_scene, box_mesh):
       "--noise-fraction", "inf"], ["--noise-fraction", "finite"]),
     (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75",
       "--resume", "--overwrite"], ["--resume", "--overwrite"]),
-    (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75", "--mode",
-      "alternating", "--force-basis", "polynomial"], ["force_basis", "mode"]),
+    (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75", "--variables",
+      "raw", "--force-basis", "polynomial"], ["force_basis", "variables"]),
 ])
 def test_bad_options(capsys, shared_tmp, case, argv, needles):
     out = shared_tmp / "o"

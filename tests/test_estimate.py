@@ -444,7 +444,8 @@ def test_two_trial_records_two_trials(md):
     ({"force_basis": "spline"}, "force_basis"),
     ({"noise_fraction": -0.5}, "noise_fraction"),
     ({"force_degree": -1}, "force_degree"),
-    ({"force_basis": "polynomial", "mode": "alternating"}, "force_basis"),
+    ({"force_basis": "polynomial", "variables": "raw"}, "force_basis"),
+    ({"variables": "unscaled"}, "variables"),
     ({"force_basis": "polynomial", "force_variables": "force"}, "force_basis"),
     ({"force_basis": "polynomial", "stopping": "paper"}, "force_basis"),
 ])
@@ -632,7 +633,7 @@ def test_cli_table1_noisy_targets_options(shared_tmp, capsys):
     (["--denoise-targets", "-1"], "--denoise-targets = -1"),
     (["--noise", "-0.1"], "--noise = -0.1"),
     (["--force-degree", "-2"], "force_degree"),
-    (["--force-basis", "polynomial", "--mode", "alternating"], "force_basis"),
+    (["--force-basis", "polynomial", "--variables", "raw"], "force_basis"),
     (["--noise-fraction", "-1"], "noise_fraction"),
 ])
 def test_cli_table1_bad_noise_options_write_nothing(shared_tmp, capsys, extra, message):

@@ -34,11 +34,14 @@ from __future__ import annotations
 from mpi4py import MPI
 from petsc4py import PETSc
 
+import contextlib
 import dataclasses
+import functools
 import logging
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import TypeVar
 
 import dolfinx
 import dolfinx.fem.petsc
@@ -74,6 +77,7 @@ from femreg_fenicsx.scene import LOCKING_NU, Scene, is_real
 __all__ = ["DirichletToNeumann", "ForwardProblem", "SOLVERS", "rigid_body_modes"]
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 SOLVERS: dict[str, dict[str, object]] = {
     "mumps": {  # LU
@@ -211,9 +215,39 @@ def rigid_body_modes(V: dolfinx.fem.FunctionSpace,
     return vecs
 
 
+#: the kinds of solve :class:`Stats` counts, by the entry point that asked for it:
+#: ``forward`` (:meth:`ForwardProblem.state`), ``adjoint`` (:meth:`~ForwardProblem.adjoint`),
+#: ``tangent`` (:meth:`~ForwardProblem.tangent_solve`: Gauss–Newton and profile re-solves),
+#: ``forces`` (:meth:`~ForwardProblem.solve_forces`), ``dtn`` (:meth:`DirichletToNeumann.apply`,
+#: on its own constrained matrix), ``dtn_inverse`` (:meth:`DirichletToNeumann.displacement_of`,
+#: a solve with K), ``prescribed`` (:meth:`~ForwardProblem.solve_prescribed`, on its own
+#: matrix) and ``other`` (:meth:`~ForwardProblem.solve` called directly)
+SOLVE_KINDS = ("forward", "adjoint", "tangent", "forces", "dtn", "dtn_inverse", "prescribed",
+               "other")
+
+
 @dataclasses.dataclass
 class Stats:
-    """Counts and wall-clock seconds of the expensive operations (this rank)."""
+    """Counts and wall-clock seconds of the expensive operations (this rank).
+
+    Two views of the solves. By path: ``solves`` (direct solves with the kept factorization
+    of K, refinement steps not included), ``krylov_solves`` / ``krylov_fallbacks`` (CG
+    preconditioned by it, ``reuse="krylov"``; a fallback is followed by a refactorization
+    and a direct solve) and ``refinements`` (extra triangular solves of iterative refinement).
+    By kind (:data:`SOLVE_KINDS`): ``solves_<kind>`` counts the systems solved (one right-hand
+    side each, whichever path served it) for each entry point, the outermost one when they
+    nest (:meth:`DirichletToNeumann.displacement_of` calls ``solve_forces``: one
+    ``dtn_inverse`` solve); ``solves_total`` (in :meth:`as_dict`) is their sum. For the
+    linear problem ``solves + krylov_solves = solves_total − solves_dtn − solves_prescribed``
+    (those two are on matrices of their own), and the triangular solves are ``solves +
+    refinements + solves_dtn + solves_prescribed``. A nonlinear problem counts a state as one
+    ``forward`` solve whatever its Newton iterations.
+
+    ``factorizations`` counts every numeric factorization: of K, of the prescribed-
+    displacement systems (``factorizations_prescribed``, one per solve), of the Dirichlet-to-
+    Neumann matrix (``factorizations_dtn``, one per map) and, for a nonlinear problem, of the
+    tangents; ``factorize_s`` their seconds (the prescribed ones with their solve).
+    """
 
     assemble_s: float = 0.0
     factorizations: int = 0
@@ -226,9 +260,53 @@ class Stats:
     krylov_s: float = 0.0
     #: iterative-refinement steps of direct solves (nearly singular K)
     refinements: int = 0
+    solves_forward: int = 0
+    solves_adjoint: int = 0
+    solves_tangent: int = 0
+    solves_forces: int = 0
+    solves_dtn: int = 0
+    solves_dtn_inverse: int = 0
+    solves_prescribed: int = 0
+    solves_other: int = 0
+    #: seconds of the Dirichlet-to-Neumann solves (:meth:`DirichletToNeumann.apply`)
+    dtn_solve_s: float = 0.0
+    factorizations_dtn: int = 0
+    factorizations_prescribed: int = 0
+
+    @property
+    def solves_total(self) -> int:
+        """Every system solved, all kinds."""
+        return sum(getattr(self, f"solves_{kind}") for kind in SOLVE_KINDS)
+
+    def count_solve(self, kind: str) -> None:
+        """One more solve of ``kind`` (one of :data:`SOLVE_KINDS`)."""
+        if kind not in SOLVE_KINDS:
+            raise ValueError(f"solve kind {kind!r}, expected one of {SOLVE_KINDS}")
+        name = f"solves_{kind}"
+        setattr(self, name, getattr(self, name) + 1)
 
     def as_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
+        return {**dataclasses.asdict(self), "solves_total": self.solves_total}
+
+
+#: the solving entry points of :class:`ForwardProblem` and the kind each counts as; a
+#: subclass's overrides are counted the same way (see ``ForwardProblem.__init_subclass__``)
+_COUNTED_METHODS = {"solve": "other", "state": "forward", "adjoint": "adjoint",
+                    "tangent_solve": "tangent", "solve_forces": "forces",
+                    "solve_prescribed": "prescribed"}
+
+
+def _counted(kind: str) -> Callable[[Callable[..., T]], Callable[..., T]]:
+    """Count each call of a solving method as one ``kind`` solve in ``self.stats``, unless
+    it runs inside another counted call (then that one counts it)."""
+    def wrap(fn: Callable[..., T]) -> Callable[..., T]:
+        @functools.wraps(fn)
+        def counted(self: ForwardProblem, *args: object, **kwargs: object) -> T:
+            with self.solve_scope(kind):
+                return fn(self, *args, **kwargs)
+        counted._solve_kind = kind  # type: ignore[attr-defined]
+        return counted
+    return wrap
 
 
 class ForwardProblem:
@@ -274,6 +352,32 @@ class ForwardProblem:
         floating: True when the scene has no fixed boundary.
         treatment: How the (possibly singular) system is solved, in words.
     """
+
+    #: the kind of the counted solve under way (see :meth:`solve_scope`), None outside one
+    _solve_kind: str | None = None
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        """A subclass's own solving methods (a nonlinear law's ``state``, ``adjoint``…) are
+        counted in ``stats`` as the ones they override."""
+        super().__init_subclass__(**kwargs)
+        for name, kind in _COUNTED_METHODS.items():
+            fn = cls.__dict__.get(name)
+            if callable(fn) and getattr(fn, "_solve_kind", None) is None:
+                setattr(cls, name, _counted(kind)(fn))
+
+    @contextlib.contextmanager
+    def solve_scope(self, kind: str) -> Iterator[None]:
+        """Count what runs inside as one ``kind`` solve (:data:`SOLVE_KINDS`) in ``stats``,
+        unless a counted solve is already under way (then that one counts it)."""
+        if self._solve_kind is not None:
+            yield
+            return
+        self.stats.count_solve(kind)
+        self._solve_kind = kind
+        try:
+            yield
+        finally:
+            self._solve_kind = None
 
     def __init__(self, scene: Scene, meshdata: MeshData, *, discretization: str | None = None,
                  law: ConstitutiveLaw = isotropic_stress,
@@ -674,6 +778,7 @@ class ForwardProblem:
         """Remove the rigid-body part of x in place (orthogonal projection). Collective."""
         self._nullspace.remove(x)
 
+    @_counted("other")
     def solve(self, b: PETSc.Vec, x: PETSc.Vec | None = None, *, project: bool = False,
               tol: float = 1e-8) -> PETSc.Vec:
         """Solve K x = b with the kept factorization (factorizing first if K changed).
@@ -714,15 +819,18 @@ class ForwardProblem:
         return x
 
     # the three solves of the forward interface (a nonlinear problem overrides them)
+    @_counted("forward")
     def state(self, b: PETSc.Vec) -> PETSc.Vec:
         """The displacement for the load b (a new vector). Collective."""
         return self.solve(b)
 
+    @_counted("adjoint")
     def adjoint(self, g: PETSc.Vec) -> PETSc.Vec:
         """λ with Kᵀ λ = g at the last state (K symmetric; rigid part of g removed on
         floating scenes): the adjoint of a functional whose derivative is g. Collective."""
         return self.solve(g, project=True)
 
+    @_counted("tangent")
     def tangent_solve(self, y: PETSc.Vec) -> PETSc.Vec:
         """δu with K δu = y at the last state: the state's derivative along a load or
         parameter change whose residual derivative is y. Collective."""
@@ -1006,6 +1114,7 @@ class ForwardProblem:
             f = f - Q @ (Q.T @ f)
         return f
 
+    @_counted("forces")
     def solve_forces(self, f: np.ndarray, *, project: bool = False) -> PETSc.Vec:
         """Displacement for nodal forces ``f`` (global force vector). Collective."""
         b = self.force_vector(f)
@@ -1024,6 +1133,7 @@ class ForwardProblem:
                                                   name=name, node_ids=self._node_ids)
         return self._boundary_nodes[name]
 
+    @_counted("prescribed")
     def solve_prescribed(self, displacement: Mapping[str, Callable[[np.ndarray], np.ndarray]
                                                      | np.ndarray],
                          f: np.ndarray | None = None) -> tuple[PETSc.Vec, np.ndarray]:
@@ -1058,6 +1168,7 @@ class ForwardProblem:
         self._release_options(self._prefix + "dirichlet_")
         self.stats.factorize_s += time.perf_counter() - t0
         self.stats.factorizations += 1
+        self.stats.factorizations_prescribed += 1
         self.check_residual(A, x, b, "prescribed-displacement solve")
         r = self.K.createVecLeft()
         self.K.mult(x, r)
@@ -1122,11 +1233,13 @@ class ForwardProblem:
         return u
 
     def surface_triangles(self, name: str) -> np.ndarray:
-        """(M, 3) triangles of a moving surface, indexing ``surfaces[name]``. Collective."""
+        """(M, 3) triangles of a boundary (any role: a moving surface, a force boundary),
+        indexing ``boundary_nodes(name)`` (``surfaces[name]`` for a moving surface), the same
+        on every rank. Collective."""
         if name not in self._triangles:
             bnd = self.scene.boundary(name)
             self._triangles[name] = surface_triangles(self.V, self.meshdata.facet_tags, bnd.tag,
-                                                      self.surfaces[name], self._node_ids)
+                                                      self.boundary_nodes(name), self._node_ids)
         return self._triangles[name]
 
     def surface_displacement(self, x: PETSc.Vec, name: str) -> np.ndarray:
@@ -1190,7 +1303,11 @@ class DirichletToNeumann:
         self.KD.setNearNullSpace(fp._nullspace)
         self.ksp = fp._make_ksp(fp._solver_opts_without_null_pivots(), fp._prefix + "dtn_")
         self.ksp.setOperators(self.KD)
+        t0 = time.perf_counter()
         self.ksp.setUp()
+        fp.stats.factorize_s += time.perf_counter() - t0
+        fp.stats.factorizations += 1
+        fp.stats.factorizations_dtn += 1
         fp._release_options(fp._prefix + "dtn_")
         self._w = self.K0.createVecLeft()
         self._r = self.K0.createVecLeft()
@@ -1216,7 +1333,10 @@ class DirichletToNeumann:
         arr_b = b.getArray()
         arr_b[self._rows] = wa[self._rows]
         b.stateIncrease()
-        self.ksp.solve(b, self._u)
+        with fp.solve_scope("dtn"):
+            t0 = time.perf_counter()
+            self.ksp.solve(b, self._u)
+            fp.stats.dtn_solve_s += time.perf_counter() - t0
         fp.check_residual(self.KD, self._u, b, "Dirichlet-to-Neumann solve")
         self.K0.mult(self._u, self._r)
         return fp.reaction_forces(self._r)
@@ -1228,7 +1348,8 @@ class DirichletToNeumann:
         if not np.array_equal(fp.E, self.E0):
             raise SolverError("DirichletToNeumann.displacement_of needs the forward problem at "
                               f"E0 = {self.E0}, it is at {fp.E}")
-        u = fp.solve_forces(f, project=True)
+        with fp.solve_scope("dtn_inverse"):
+            u = fp.solve_forces(f, project=True)
         w = fp.restrict_to_forces(u)
         u.destroy()
         return w

@@ -44,8 +44,9 @@ from collections.abc import Mapping
 import numpy as np
 
 from femreg_fenicsx.collective import collective
-from femreg_fenicsx.exceptions import SceneError
+from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.forward import ForwardProblem
+from femreg_fenicsx.laplace_beltrami import laplace_beltrami_eigen
 from femreg_fenicsx.misfit import (
     DistanceMap,
     TargetSurface,
@@ -316,31 +317,106 @@ class ReducedFunctional:
         scenes the rigid-body motions are removed (they produce no force: the rigid controls
         c carry them). Collective (the same basis on every rank: rank 0's, broadcast)."""
         fp = self.fp
+
+        def block(name: str, sel: np.ndarray) -> np.ndarray:
+            return polynomial_basis(fp.forces.coords[sel], degree)
+
+        return self._force_basis(block, with_triangles=False)
+
+    def laplace_beltrami_force_basis(self, k: int, *, mass: str = "lumped") -> np.ndarray:
+        """Orthonormal basis (3 N_force, m) of force-node displacements that are, on each
+        force boundary separately, combinations of its first ``k`` Laplace–Beltrami
+        eigenfunctions (:func:`~femreg_fenicsx.laplace_beltrami.laplace_beltrami_eigen`, from
+        the boundary's own triangles: cotangent stiffness and a ``"lumped"`` or
+        ``"consistent"`` mass matrix), each in x, y and z: 3k columns per boundary before the
+        rigid-body motions are removed (floating scenes) and the whole is orthonormalized
+        in the force-node layout, as for :meth:`polynomial_force_basis`. Unlike polynomials
+        in global coordinates the eigenfunctions follow the surface: on a long, curved organ
+        the first ones vary slowly along it. Vertices of a force boundary that are not force
+        nodes (those on a fixed boundary) carry a zero (Dirichlet) condition. On floating
+        scenes the span's directions nearest the rigid motions are dropped (the discrete
+        first eigenfunctions are linear only nearly: cosines 0.999999 with the rotations on
+        the outer sphere at h = 0.8), the rest projected off them. On a sphere the
+        eigenfunctions are the spherical harmonics, so k = (d + 1)² spans what degree d
+        does. Collective (the same basis on every rank: rank 0's, broadcast)."""
+        fp = self.fp
+
+        def block(name: str, sel: np.ndarray) -> np.ndarray:
+            nodes = fp.boundary_nodes(name)
+            tris = fp.surface_triangles(name)
+            # the force nodes of this boundary among its vertices (fixed vertices are not)
+            pos = np.searchsorted(nodes.node_ids, fp.forces.node_ids[sel])
+            _, phi = laplace_beltrami_eigen(nodes.coords, tris, k, mass=mass, free=pos)
+            phi = phi[pos]
+            B = np.zeros((len(sel), 3, k, 3))
+            for comp in range(3):
+                B[:, comp, :, comp] = phi
+            return B.reshape(3 * len(sel), 3 * k)
+
+        return self._force_basis(block, with_triangles=True, near_rigid=0.5)
+
+    def _force_basis(self, block, *, with_triangles: bool,
+                     near_rigid: float | None = None) -> np.ndarray:
+        """The force-node basis of per-boundary blocks ``block(name, sel)`` ((3 len(sel), m)
+        on the force nodes ``sel`` of boundary ``name``), rigid motions removed on floating
+        scenes (first, with ``near_rigid``, the directions of the span whose cosine with the
+        rigid subspace exceeds it), orthonormalized; computed on rank 0 and broadcast.
+        Collective."""
+        fp = self.fp
         ids = fp.forces.node_ids
         if len(ids) == 0:
             return np.zeros((0, 0))
-        # node sets on every rank (collective); the bases on rank 0 only
-        members = [fp.boundary_nodes(b.name).node_ids for b in fp.scene.boundaries_with("force")]
-        B = None
+        # node sets (and triangles) on every rank (collective); the bases on rank 0 only
+        names = [b.name for b in fp.scene.boundaries_with("force")]
+        members = [fp.boundary_nodes(name).node_ids for name in names]
+        if with_triangles:
+            for name in names:
+                fp.surface_triangles(name)
+        B, err = None, None
         if fp.comm.rank == 0:
-            blocks = []
-            for node_ids in members:
-                sel = np.flatnonzero(np.isin(ids, node_ids))
-                if len(sel) == 0:
-                    continue
-                Bb = polynomial_basis(fp.forces.coords[sel], degree)
-                full = np.zeros((3 * len(ids), Bb.shape[1]))
-                full[(3 * sel[:, None] + np.arange(3)).ravel()] = Bb
-                blocks.append(full)
-            B = np.hstack(blocks)
-            if self._Qf is not None and self._Qf.size:
-                B = B - self._Qf @ (self._Qf.T @ B)
-            U, sv, _ = np.linalg.svd(B, full_matrices=False)  # boundaries may share nodes
-            B = U[:, sv > 1e-8 * sv[0]]
+            try:
+                B = self._force_basis_rank0(block, names, members, near_rigid)
+            except FemregError as e:  # raised on every rank, not left to hang the others
+                err = e
+            except Exception as e:  # noqa: BLE001  (e.g. ARPACK's no-convergence: likewise)
+                err = FemregError(f"force basis: {type(e).__name__}: {e}")
         # on rank 0 only, then broadcast: the singular values are nearly all 1, so the
         # singular vectors are any rotation of that subspace, and last-digit differences
         # (threaded BLAS) would give every rank a different basis
-        return fp.comm.bcast(B, root=0)
+        B, err = fp.comm.bcast((B, err), root=0)
+        if err is not None:
+            raise err
+        return B
+
+    def _force_basis_rank0(self, block, names: list[str], members: list[np.ndarray],
+                           near_rigid: float | None) -> np.ndarray:
+        """The work of :meth:`_force_basis` on rank 0 (not collective)."""
+        ids = self.fp.forces.node_ids
+        blocks = []
+        for name, node_ids in zip(names, members):
+            sel = np.flatnonzero(np.isin(ids, node_ids))
+            if len(sel) == 0:
+                continue
+            Bb = block(name, sel)
+            full = np.zeros((3 * len(ids), Bb.shape[1]))
+            full[(3 * sel[:, None] + np.arange(3)).ravel()] = Bb
+            blocks.append(full)
+        B = np.hstack(blocks)
+        Qf = self._Qf
+        if near_rigid is not None and Qf is not None and Qf.size:
+            # a span that holds the rigid motions only nearly (a discrete eigenfunction is
+            # not exactly linear): drop its directions within acos(near_rigid) of the rigid
+            # subspace, else projecting them off leaves a residue of ~1e-3 that
+            # orthonormalization would blow up into rough, meaningless columns
+            U, sv, _ = np.linalg.svd(B, full_matrices=False)
+            B = U[:, sv > 1e-8 * sv[0]]
+            P, cos, _ = np.linalg.svd(B.T @ Qf, full_matrices=True)
+            n_drop = int(np.sum(cos > near_rigid))
+            B = B @ P[:, n_drop:]
+        if Qf is not None and Qf.size:
+            B = B - Qf @ (Qf.T @ B)
+        U, sv, _ = np.linalg.svd(B, full_matrices=False)  # boundaries may share nodes
+        return U[:, sv > 1e-8 * sv[0]]
 
     def project_forces(self, f: np.ndarray) -> np.ndarray:
         """The equilibrated part P_f f of nodal forces (identity for non-floating scenes)."""

@@ -218,8 +218,8 @@ def rigid_body_modes(V: dolfinx.fem.FunctionSpace,
 #: the kinds of solve :class:`Stats` counts, by the entry point that asked for it:
 #: ``forward`` (:meth:`ForwardProblem.state`), ``adjoint`` (:meth:`~ForwardProblem.adjoint`),
 #: ``tangent`` (:meth:`~ForwardProblem.tangent_solve`: Gauss–Newton and profile re-solves),
-#: ``forces`` (:meth:`~ForwardProblem.solve_forces`), ``dtn`` (:meth:`DirichletToNeumann.apply`,
-#: on its own constrained matrix), ``dtn_inverse`` (:meth:`DirichletToNeumann.displacement_of`,
+#: ``forces`` (:meth:`~ForwardProblem.solve_forces`), ``dtn`` (:meth:`DirichletToNeumann.apply`
+#: and :meth:`~DirichletToNeumann.solve`, on its own constrained matrix), ``dtn_inverse`` (:meth:`DirichletToNeumann.displacement_of`,
 #: a solve with K), ``prescribed`` (:meth:`~ForwardProblem.solve_prescribed`, on its own
 #: matrix) and ``other`` (:meth:`~ForwardProblem.solve` called directly)
 SOLVE_KINDS = ("forward", "adjoint", "tangent", "forces", "dtn", "dtn_inverse", "prescribed",
@@ -1333,13 +1333,25 @@ class DirichletToNeumann:
         arr_b = b.getArray()
         arr_b[self._rows] = wa[self._rows]
         b.stateIncrease()
-        with fp.solve_scope("dtn"):
-            t0 = time.perf_counter()
-            self.ksp.solve(b, self._u)
-            fp.stats.dtn_solve_s += time.perf_counter() - t0
+        self.solve(b, self._u)
         fp.check_residual(self.KD, self._u, b, "Dirichlet-to-Neumann solve")
         self.K0.mult(self._u, self._r)
         return fp.reaction_forces(self._r)
+
+    def solve(self, b: PETSc.Vec, x: PETSc.Vec) -> PETSc.Vec:
+        """x = KD⁻¹ b with the kept factorization of the constrained matrix KD (K(E₀) with
+        the force dofs held: rows and columns identity), counted in the forward problem's
+        ``stats`` as a ``dtn`` solve; b must be zero on the force dofs for the solution of K
+        with them held at zero. No residual check (the caller's). Collective."""
+        fp = self.fp
+        with fp.solve_scope("dtn"):
+            t0 = time.perf_counter()
+            self.ksp.solve(b, x)
+            fp.stats.dtn_solve_s += time.perf_counter() - t0
+        if self.ksp.getConvergedReason() < 0:
+            raise SolverError(f"scene {fp.scene.name!r}: Dirichlet-to-Neumann solve diverged "
+                              f"(KSP reason {self.ksp.getConvergedReason()})")
+        return x
 
     def displacement_of(self, f: np.ndarray) -> np.ndarray:
         """The force-node displacement w of K(E₀) u = B f (E₀ must be current); for P1,

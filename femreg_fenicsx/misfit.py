@@ -12,7 +12,8 @@ Two distance modes:
   Since ∂(½|d|²)/∂p = d wherever the closest point is unique, the misfit gradient needs no
   Jacobian of d. Closest points come from libigl's AABB tree when ``igl`` is importable,
   otherwise from scipy's cKDTree with an exact point–triangle projection over the
-  provably sufficient candidate set (both exact; see :func:`closest_points`).
+  provably sufficient candidate set (both exact; see :func:`closest_points`); either tree
+  is built once per target and kept.
 * ``"map"`` (the paper's): a vector distance map on a voxel grid (spacing in physical
   units) with trilinear lookup; the gradient is the exact derivative of the interpolant
   Jᵀd, so Φ and its gradient stay consistent.
@@ -52,6 +53,18 @@ def closest_point_backend() -> str:
 
 # --- target surfaces --------------------------------------------------------------------------
 
+#: the instance attribute of a :class:`TargetSurface` that keeps its search structures
+_SEARCH_CACHE = "_closest_search"
+
+
+def _frozen_copy(a: np.ndarray, dtype: type) -> np.ndarray:
+    """A read-only C-contiguous ``dtype`` copy of ``a`` (the caller's array is neither
+    aliased nor frozen)."""
+    out = np.array(a, dtype=dtype, order="C", copy=True)
+    out.flags.writeable = False
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class TargetSurface:
     """A closed, non-degenerate triangle surface.
@@ -66,6 +79,10 @@ class TargetSurface:
             more than two triangles is refused either way.
         normals: Optional (n, 3) unit vertex normals (e.g. from :meth:`denoised`'s fits),
             used by :meth:`smoothed` instead of normals estimated from the triangles.
+
+    The arrays are read-only copies: a surface does not change after construction, so its
+    closest-point search structure (libigl's AABB tree or the scipy fallback's KD-tree) is
+    built at the first :func:`closest_points` and kept with it.
     """
 
     name: str
@@ -76,8 +93,8 @@ class TargetSurface:
     normals: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        V = np.ascontiguousarray(self.vertices, dtype=np.float64)
-        F = np.ascontiguousarray(self.triangles, dtype=np.int64)
+        V = _frozen_copy(self.vertices, np.float64)
+        F = _frozen_copy(self.triangles, np.int64)
         object.__setattr__(self, "vertices", V)
         object.__setattr__(self, "triangles", F)
         where = f"target {self.name!r} ({self.source})"
@@ -92,6 +109,7 @@ class TargetSurface:
             if N.shape != V.shape or not np.all(np.isfinite(N)):
                 raise TargetError(f"{where}: normals must be a finite {V.shape} array, "
                                   f"got {N.shape}")
+            N.flags.writeable = False
             object.__setattr__(self, "normals", N)
         if F.min() < 0 or F.max() >= len(V):
             raise TargetError(f"{where}: triangle indices outside [0, {len(V)})")
@@ -110,6 +128,34 @@ class TargetSurface:
         if n_multi or (self.closed and n_open):
             raise TargetError(f"{where}: surface is not closed: {n_open} boundary edge(s), "
                               f"{n_multi} edge(s) shared by more than two triangles")
+
+    def __getstate__(self) -> dict[str, object]:
+        # the kept closest-point search structures (an igl.AABB cannot be pickled) stay behind
+        return {k: v for k, v in self.__dict__.items() if k != _SEARCH_CACHE}
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        for key in ("vertices", "triangles", "normals"):
+            if isinstance(state.get(key), np.ndarray):  # unpickled arrays are writeable
+                state[key] = _frozen_copy(state[key], state[key].dtype)
+        self.__dict__.update(state)
+
+    def _search(self, backend: str) -> object:
+        """The closest-point search structure of ``backend`` for this surface, built on first
+        use and kept: libigl's AABB tree, or :class:`_ScipyClosest` (centroid KD-tree and
+        triangle corners). The surface cannot change (frozen, read-only arrays), so a kept
+        structure never goes stale."""
+        cache = self.__dict__.get(_SEARCH_CACHE)
+        if cache is None:
+            cache = {}
+            object.__setattr__(self, _SEARCH_CACHE, cache)
+        if backend not in cache:
+            if backend == "libigl":
+                tree = _igl.AABB()
+                tree.init(self.vertices, self.triangles)
+                cache[backend] = tree
+            else:
+                cache[backend] = _ScipyClosest(self.vertices, self.triangles)
+        return cache[backend]
 
     @classmethod
     def from_file(cls, path: Path | str, name: str) -> TargetSurface:
@@ -661,6 +707,9 @@ def closest_points(P: np.ndarray, target: TargetSurface | AnalyticSphere, *,
     An :class:`AnalyticSphere` answers in closed form (``backend`` is then ignored) and has
     no triangles: its indices are all -1.
 
+    The search structure (libigl's AABB tree, or the fallback's centroid KD-tree) is built
+    at the first call for a target and kept with it: later calls only search.
+
     Args:
         backend: ``"libigl"``, ``"scipy"`` or None (libigl when available).
     """
@@ -674,24 +723,12 @@ def closest_points(P: np.ndarray, target: TargetSurface | AnalyticSphere, *,
     if backend == "libigl":
         if _igl is None:
             raise TargetError("closest_points: libigl is not installed")
-        _, I, C = _igl.point_mesh_squared_distance(P, target.vertices, target.triangles)
+        tree = target._search("libigl")
+        _, I, C = tree.squared_distance(target.vertices, target.triangles, P)
         return np.asarray(C), np.asarray(I, dtype=np.int64)
     if backend != "scipy":
         raise TargetError(f"closest_points: backend = {backend!r}, expected 'libigl' or 'scipy'")
-    return _searcher(target)(P)
-
-
-_SEARCHERS: dict[int, tuple[TargetSurface, _ScipyClosest]] = {}
-
-
-def _searcher(target: TargetSurface) -> _ScipyClosest:
-    hit = _SEARCHERS.get(id(target))
-    if hit is None or hit[0] is not target:
-        if len(_SEARCHERS) > 32:
-            _SEARCHERS.clear()
-        hit = (target, _ScipyClosest(target.vertices, target.triangles))
-        _SEARCHERS[id(target)] = hit
-    return hit[1]
+    return target._search("scipy")(P)
 
 
 # --- the paper's vector distance map ----------------------------------------------------------

@@ -516,7 +516,9 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                         "displacements (scaled, default), or E and nodal forces as they are "
                         "(raw: the paper's alternation)")
     p.add_argument("--max-iterations", type=int, default=300)
-    p.add_argument("--block-iterations", type=int, default=5)
+    p.add_argument("--block-iterations", type=int, default=2,
+                   help="L-BFGS-B iterations per F or E block of --mode alternating "
+                        "(default 2, measured; the paper: 5)")
     p.add_argument("--two-trial", action="store_true", help="the paper's two-trial scheme")
     p.add_argument("--reuse", default=None, choices=["refactor", "krylov"],
                    help="after an E change: CG preconditioned by the kept factorization of the "

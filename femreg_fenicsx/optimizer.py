@@ -6,7 +6,8 @@ Two modes over the :class:`~femreg_fenicsx.reduced.ReducedFunctional`:
   the RMS of the initial forces. This removes the ~1000× gap between |∂Φ/∂E| and |∂Φ/∂F|
   that motivated the paper's alternation.
 * ``"alternating"`` (the paper's): an F block then an E block, ``block_iterations`` L-BFGS-B
-  iterations each, in the raw variables, repeated.
+  iterations each (default 2; the paper's 5 measured slower and less accurate), repeated,
+  in the same scaled variables (``variables="raw"``: the paper's E and nodal forces).
 
 Initial forces follow the paper's section 3.5: each force node is moved onto its target by
 the distance field (a Dirichlet condition), the problem is solved with the initial E, and the
@@ -80,7 +81,9 @@ class EstimateOptions:
     """Settings of :func:`estimate` (validated on construction)."""
 
     mode: str = "joint"
-    block_iterations: int = 5
+    #: L-BFGS-B iterations per block of the alternating mode: 2, measured (Table 1 at mesh
+    #: size 0.6 in scaled variables: 312 iterations, worst +0.24 %; with 5: 843, +0.39 %)
+    block_iterations: int = 2
     max_iterations: int = 300
     two_trial: bool = False
     stopping: str = "scaled"

@@ -392,6 +392,25 @@ def test_alternating_mode_records_blocks(md):
     assert 100.0 < res.E["inner"] < 200.0
 
 
+@pytest.mark.parametrize("variables, max_error, max_its", [("scaled", 1e-3, 70),
+                                                            ("raw", None, None)])
+def test_alternating_mode_in_scaled_variables(sphere_mesh, variables, max_error, max_its):
+    """The alternation with its default 2-iteration blocks: in scaled variables Table 1's
+    case 100 (from 200, mesh size 0.6) converges within 0.1 % in <= 70 iterations (measured
+    +0.004 % in 47); in the paper's raw variables it is still far off after as many."""
+    opts = EstimateOptions(mode="alternating", variables=variables, max_iterations=70)
+    assert opts.block_iterations == 2
+    _, res, rf = table1_case(sphere_mesh(0.6), true_E=100.0, initial_E=200.0, mesh_size=0.6,
+                             options=opts)
+    rf.fp.destroy()
+    err = abs(res.E["inner"] / 100.0 - 1)
+    if variables == "scaled":
+        assert res.reason == "converged" and res.iterations <= max_its, res.reason
+        assert err <= max_error, res.E
+    else:
+        assert err > 10 * 1e-3, res.E  # the paper's raw alternation: not there yet
+
+
 def test_paper_stopping_rule(md):
     """stopping="paper": |∂Φ/∂E| < 1e-7 |E| and |∂Φ/∂F| < 1e-4 |F| at the last iterate;
     a looser rule than the scaled one here, still within 1 %."""

@@ -257,6 +257,24 @@ def plot(res: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
+def merge(paths: list[Path], out: Path) -> int:
+    """One result from several runs of the same settings (their estimate rows joined, the
+    first span part); written next to ``out`` under the first file's name."""
+    import json  # noqa: PLC0415
+
+    parts = [json.loads(path.read_text()) for path in paths]
+    res = parts[0]
+    res["merged_from"] = [str(path) for path in paths]
+    res["estimate"] = [r for part in parts for r in part.get("estimate", [])]
+    span = next((part["span"] for part in parts if "span" in part), None)
+    if span is not None:
+        res["span"] = span
+    res["settings"]["noises"] = sorted({r["noise"] for r in res["estimate"]})
+    out.mkdir(parents=True, exist_ok=True)
+    write_results(out / paths[0].stem, res, markdown, plot)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     p.add_argument("--h", type=float, default=None, help="mesh size (default 0.5; 0.8 --quick)")
@@ -273,7 +291,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "out")
     p.add_argument("--env", default=None)
+    p.add_argument("--merge", nargs="+", type=Path, default=[],
+                   help="only merge these JSON files (e.g. runs split by noise) into --out")
     args = p.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.out)
     h = args.h or (0.8 if args.quick else 0.5)
     cases = CASES[:1] if args.quick else CASES
     PROFILE["value"] = args.profile

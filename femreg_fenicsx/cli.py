@@ -264,6 +264,7 @@ def _options(args: argparse.Namespace) -> Any:
                            max_iterations=args.max_iterations, two_trial=args.two_trial,
                            block_iterations=args.block_iterations,
                            force_basis=args.force_basis, force_degree=args.force_degree,
+                           force_modes=args.force_modes,
                            noise_fraction=_noise_fraction(args))
 
 
@@ -524,12 +525,17 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                    help="after an E change: CG preconditioned by the kept factorization of the "
                         "old E (default with a direct solver; refactorizes when that gets slow), "
                         "or always refactorize (default with CG)")
-    p.add_argument("--force-basis", default="nodal", choices=["nodal", "polynomial"],
+    p.add_argument("--force-basis", default="nodal",
+                   choices=["nodal", "polynomial", "laplace-beltrami"],
                    help="force-node displacements free per node (the paper's nodal forces), or "
-                        "in the span of polynomials of degree --force-degree (smooth loads: "
-                        "use on noisy targets, where nodal forces fit the noise)")
+                        "in the span of polynomials of degree --force-degree, or of the first "
+                        "--force-modes Laplace-Beltrami eigenfunctions of each force boundary "
+                        "(smooth loads: use on noisy targets, where nodal forces fit the noise)")
     p.add_argument("--force-degree", type=int, default=4, metavar="P",
                    help="degree of the polynomial force basis (default 4)")
+    p.add_argument("--force-modes", type=int, default=25, metavar="K",
+                   help="eigenfunctions per force boundary of the Laplace-Beltrami basis "
+                        "(default 25)")
     p.add_argument("--noise-fraction", type=_finite, default=None, metavar="K",
                    help="for noisy targets: stop once the remaining steps are below K times "
                         "the uncertainty the residuals leave (e.g. 0.1; default 0, and 0.1 for "

@@ -62,7 +62,7 @@ import scipy.optimize
 from femreg_fenicsx.collective import collective, on_rank0
 from femreg_fenicsx.exceptions import FemregError, NewtonError, SceneError
 from femreg_fenicsx.forward import DirichletToNeumann
-from femreg_fenicsx.misfit import residuals
+from femreg_fenicsx.misfit import residual_jacobian, residuals
 from femreg_fenicsx.reduced import ProfiledLnE, ReducedFunctional
 from femreg_fenicsx.scene import LOCKING_NU, is_integer, is_real
 
@@ -73,7 +73,7 @@ log = logging.getLogger(__name__)
 
 MODES = ("joint", "alternating")
 STOPPING = ("scaled", "paper")
-FORCE_BASES = ("nodal", "polynomial")
+FORCE_BASES = ("nodal", "polynomial", "laplace-beltrami")
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -97,6 +97,9 @@ class EstimateOptions:
     force_variables: str = "displacement"
     force_basis: str = "nodal"
     force_degree: int = 4
+    #: eigenfunctions per force boundary of force_basis="laplace-beltrami" (on a sphere
+    #: (d + 1)² spans what polynomials of degree d do: 25 ≈ degree 4)
+    force_modes: int = 25
     noise_fraction: float = 0.0
     #: bounds of parameter controls (``ReducedFunctional(parameters=...)``) by parameter
     #: name; a parameter not listed is unbounded
@@ -118,10 +121,10 @@ class EstimateOptions:
             raise SceneError(f"force_basis = {self.force_basis!r}, expected one of {FORCE_BASES}")
         if self.variables not in ("scaled", "raw"):
             raise SceneError(f"variables = {self.variables!r}, expected 'scaled' or 'raw'")
-        if self.force_basis == "polynomial" and (self.variables != "scaled"
+        if self.force_basis != "nodal" and (self.variables != "scaled"
                                                  or self.force_variables != "displacement"
                                                  or self.stopping != "scaled"):
-            raise SceneError("force_basis = 'polynomial' needs variables = 'scaled', "
+            raise SceneError(f"force_basis = {self.force_basis!r} needs variables = 'scaled', "
                              "force_variables = 'displacement' (it spans force-node "
                              "displacements) and stopping = 'scaled' (the paper's |dPhi/dF| "
                              "rule sees gradient components outside the basis), got variables "
@@ -130,6 +133,9 @@ class EstimateOptions:
         if not is_integer(self.force_degree) or self.force_degree < 0:
             raise SceneError(f"force_degree = {self.force_degree!r}, expected an integer >= 0")
         self.force_degree = int(self.force_degree)
+        if not is_integer(self.force_modes) or self.force_modes < 1:
+            raise SceneError(f"force_modes = {self.force_modes!r}, expected an integer >= 1")
+        self.force_modes = int(self.force_modes)
         if self.initial_forces not in ("dirichlet", "zero"):
             raise SceneError(f"initial_forces = {self.initial_forces!r}, expected 'dirichlet' or 'zero'")
         if not (is_real(self.noise_fraction) and self.noise_fraction >= 0
@@ -749,11 +755,14 @@ def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:
 
 def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
                dtn: DirichletToNeumann | None, s_f: float, s_len: float,
-               basis: np.ndarray | None = None, s_theta: np.ndarray | None = None) -> bool:
-    """The stopping rule (see the module docstring)."""
+               basis: np.ndarray | None = None, s_theta: np.ndarray | None = None,
+               h_c: np.ndarray | None = None) -> bool:
+    """The stopping rule (see the module docstring). ``h_c``: Gauss–Newton curvatures of the
+    rigid coefficients c (:func:`_rigid_curvatures`)."""
     gE, gF = g[rf.E_slice], g[rf.F_slice]
     f = x[rf.F_slice]
     sigma = rf.rms(x)  # σ̂ of the noise floors below
+    f_floor = 0.0
     if opts.stopping == "scaled" and dtn is not None:
         # displacement-parametrized forces: the step they would still move their nodes by
         gw = dtn.apply(gF) if rf.n_F else gF
@@ -766,9 +775,9 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
         f_ok = rf.n_F == 0 or np.sqrt(np.mean(gw**2)) < max(opts.f_step_tol * s_f, f_floor)
     else:
         f_ok = rf.n_F == 0 or np.linalg.norm(gF) < opts.f_gradient_tol * np.linalg.norm(f)
-    if opts.stopping == "scaled" and rf.n_c:  # translations: Hessian ≈ N_vertices / 3
-        n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
-        f_ok = f_ok and np.max(np.abs(g[rf.c_slice])) * 3.0 / n_v < opts.f_step_tol * s_len
+    if opts.stopping == "scaled" and rf.n_c:  # rigid coefficients: their Gauss–Newton step
+        h = _rigid_curvatures(rf, x) if h_c is None else h_c
+        f_ok = f_ok and bool(np.max(np.abs(g[rf.c_slice]) / h) < opts.f_step_tol * s_len)
     if not f_ok:
         return False
     if rf.n_theta:  # parameter controls: their Gauss–Newton step relative to their scale
@@ -793,7 +802,67 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
     # noise floor: σ̂/√curvature is (a lower bound of) the standard deviation of ln E that the
     # residuals leave; a step far below it changes nothing that the data can tell
     floor = opts.noise_fraction * sigma / np.sqrt(np.maximum(curv, 1e-300))
-    return bool(np.all(steps < np.maximum(opts.lnE_step_tol, floor)))
+    if not np.all(steps < np.maximum(opts.lnE_step_tol, floor)):
+        return False
+    return _force_step_ok(rf, opts, x, g, dtn, s_f, basis, f_floor)
+
+
+def _force_step_ok(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
+                   dtn: DirichletToNeumann | None, s_f: float, basis: np.ndarray | None,
+                   floor: float) -> bool:
+    """The force criterion with its curvature measured (scaled stopping, displacement
+    variables): RMS(S ∂Φ/∂F) is the force-node step only where every force node is a moving
+    vertex on its target (Gauss–Newton curvature 1 per node); in general the step along that
+    gradient direction g_w is α g_w with α = |g_w|² / |J δu|², δu the response to the forces
+    S g_w (one re-solve). Checked last, once the cheaper criteria pass. Collective."""
+    if opts.stopping != "scaled" or dtn is None or rf.n_F == 0:
+        return True
+    fp = rf.fp
+    gw = dtn.apply(g[rf.F_slice])
+    if basis is not None:
+        gw = basis @ (basis.T @ gw)
+    gg = float(gw @ gw)
+    if gg == 0.0:
+        return True
+    ev = rf.evaluate(x)
+    b = fp.force_vector(rf.project_forces(dtn.apply(gw)))
+    du = fp.tangent_solve(b)
+    b.destroy()
+    uarr = fp.vertex_values(ev.u).reshape(-1, 3)
+    darr = fp.vertex_values(du).reshape(-1, 3)
+    du.destroy()
+    q = 0.0
+    for name, nodes in fp.surfaces.items():
+        J = residual_jacobian(nodes.local_coords() + uarr[nodes.blocks], rf.targets[name])
+        r = np.einsum("nij,nj->ni", J, darr[nodes.blocks])
+        q += float(np.sum(r * r))
+    q = fp.comm.allreduce(q, op=MPI.SUM)
+    alpha = gg / q if q > 0 else math.inf
+    return bool(alpha * math.sqrt(gg / len(gw)) < max(opts.f_step_tol * s_f, floor))
+
+
+def _rigid_curvatures(rf: ReducedFunctional, x: np.ndarray) -> np.ndarray:
+    """Gauss–Newton curvature Σ_v |(∂d/∂p) r_k(v)|² of each rigid coefficient c_k at x (no
+    solve: the modes' vertex values). Collective."""
+    fp = rf.fp
+    ev = rf.evaluate(x)
+    uarr = fp.vertex_values(ev.u).reshape(-1, 3)
+    jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks], rf.targets[name])
+           for name, nodes in fp.surfaces.items()}
+    h = np.zeros(rf.n_c)
+    for k, mode in enumerate(rf._R):
+        marr = fp.vertex_values(mode).reshape(-1, 3)
+        for name, nodes in fp.surfaces.items():
+            r = np.einsum("nij,nj->ni", jac[name], marr[nodes.blocks])
+            h[k] += float(np.sum(r * r))
+    h = fp.comm.allreduce(h, op=MPI.SUM)
+    return np.maximum(h, 1e-300)
+
+
+def _scene_length(rf: ReducedFunctional) -> float:
+    """Bounding-box diagonal of the moving surfaces (not collective: global coordinates)."""
+    X = np.concatenate([nodes.coords for nodes in rf.fp.surfaces.values()])
+    return float(np.linalg.norm(X.max(axis=0) - X.min(axis=0)))
 
 
 def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, trial: int,
@@ -805,7 +874,9 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     x_rest = x.copy()
     x_rest[rf.F_slice] = 0.0
     x_rest[rf.c_slice] = 0.0
-    s_len = rf.rms(x_rest) or 1.0  # lengths on the scale of the initial surface distance
+    # lengths on the scale of the initial surface distance (targets on the moving surfaces:
+    # 1e-3 of the scene's size)
+    s_len = rf.rms(x_rest) or 1e-3 * _scene_length(rf)
     f = x[rf.F_slice]
     dtn = None
     if scaled and rf.n_F and opts.force_variables == "displacement":
@@ -815,11 +886,14 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         w = dtn.displacement_of(f)
         s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_len
     else:
-        s_f = float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f) else 1.0
+        # raw forces: their RMS, or the force E_ref s_len h that moves a node by s_len
+        s_f = (float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f)
+               else rf.fp.scene.reference.E * s_len * _mean_edge(rf))
     basis = None
     profile = None
-    if dtn is not None and opts.force_basis == "polynomial":
-        basis = rf.polynomial_force_basis(opts.force_degree)
+    if dtn is not None and opts.force_basis != "nodal":
+        basis = (rf.polynomial_force_basis(opts.force_degree) if opts.force_basis == "polynomial"
+                 else rf.laplace_beltrami_force_basis(opts.force_modes))
         x = x.copy()  # start from the initial forces' part in the basis
         x[rf.F_slice] = dtn.apply(basis @ (basis.T @ w))
         directions: list[np.ndarray] = []  # the basis as nodal forces S B, made when needed
@@ -828,10 +902,14 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             if not directions:
                 directions.append(np.stack([dtn.apply(b) for b in basis.T], axis=1))
             return rf.profiled_lnE(xk, directions[0])
-    # a translation moves all N surface vertices: scale it so its curvature (≈ N/3 per unit)
-    # matches that of one force-node displacement component
+    # a translation moves all surface vertices: scale each rigid coefficient so its
+    # Gauss–Newton curvature matches that of one force-node displacement component
+    h_c = _rigid_curvatures(rf, x) if rf.n_c else np.ones(0)
+    s_c = (s_f if dtn is not None else s_len) / np.sqrt(h_c)
+    # the objective in units of its value at rest (½ N s_len²): L-BFGS-B's first step and
+    # line search then do not depend on the length unit
     n_v = sum(nodes.size for nodes in rf.fp.surfaces.values())
-    s_c = (s_f if dtn is not None else s_len) * math.sqrt(3.0 / max(n_v, 1))
+    s_phi = 0.5 * n_v * s_len**2
     # parameter controls in units of their starting values (1 where that is 0)
     t0 = np.abs(x[rf.theta_slice])
     s_theta = np.where(t0 > 0, t0, 1.0)
@@ -878,15 +956,16 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                     raise
                 log.warning("a trial step failed (%s): the line search backs off", err)
                 return 10.0 * state["phi_max"] + 1.0, state["grad"]
+            phi = phi / s_phi
             state["phi_max"] = max(state.get("phi_max", phi), phi)
-            state["grad"] = var.grad_z(xz, g)
+            state["grad"] = var.grad_z(xz, g) / s_phi
             return phi, state["grad"].copy()
 
         def callback(zk: np.ndarray, *args: Any) -> None:
             xk = var.x_of(zk, x_base)
             state["x"], state["n"] = xk, state["n"] + 1
             record(xk, block)
-            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len, basis, s_theta):
+            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len, basis, s_theta, h_c):
                 raise _Stop("converged")
             if counter["it"] >= opts.max_iterations:
                 raise _Stop("max_iterations")
@@ -913,7 +992,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         nonlocal x
         if not (rec.records and rec.records[-1]["trial"] == trial + 1):
             record(x, "initial", advance=False)  # the starting point of a trial
-        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len, basis, s_theta):
+        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len, basis, s_theta, h_c):
             return x, "converged"
         stalls = 0
         while True:

@@ -246,3 +246,18 @@ def test_cli_bad_estimate_parameter_writes_nothing(sphere_msh, shared_tmp, capsy
     if MPI.COMM_WORLD.rank == 0:
         printed = capsys.readouterr().out
         assert "femreg: error:" in printed and message in printed, printed
+
+
+def test_laplace_beltrami_force_basis_through_the_optimizer(box_mesh, box_scene):
+    """force_basis='laplace-beltrami': the box's top layer E from exact pressure targets
+    (a uniform pressure lies in the span of the first eigenfunctions: the constant), from E
+    3x too low, within 0.5 %."""
+    scene = _box(box_scene, E_TRUE, 0.3)
+    targets = synthetic_targets(scene, box_mesh, E_true={"top": E_TRUE}, pressure=1.0)
+    fp = ForwardProblem(_box(box_scene, 10.0, 0.3), box_mesh)
+    rf = ReducedFunctional(fp, targets)
+    res = estimate(rf, EstimateOptions(force_basis="laplace-beltrami", force_modes=16))
+    assert res.reason == "converged", res.warnings
+    assert res.E["top"] == pytest.approx(E_TRUE, rel=5e-3)
+    assert res.lnE_std is not None and res.lnE_std["top"] < 0.05
+    fp.destroy()

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 
-from femreg_fenicsx import cli
+from femreg_fenicsx import cli, compat
 from femreg_fenicsx import mesh as meshmod
 from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.experiments import PAPER_TABLE1, synthetic_targets, table1, table1_case
@@ -79,20 +79,22 @@ def _bcast_exists(path: Path) -> bool:
 #: true E -> (initial E, error in %, iterations); 168 iterations for the nine, and
 #: true E = 1000 from 1500: -0.045 % in 18 iterations.
 README_TABLE1_H = 0.6
-README_TABLE1 = {50: (100, -0.062, 32), 100: (200, -0.012, 25), 150: (200, -0.056, 11),
-                 200: (300, -0.001, 22), 250: (300, -0.008, 17), 300: (400, -0.069, 8),
-                 350: (400, -0.012, 16), 400: (500, -0.015, 18), 450: (500, -0.019, 19)}
-README_TABLE1_TOTAL = 168
-README_E1000 = (1500, -0.045, 18)
+README_TABLE1 = {50: (100, -0.083, 20), 100: (200, -0.012, 22), 150: (200, -0.056, 10),
+                 200: (300, -0.073, 12), 250: (300, -0.012, 17), 300: (400, -0.009, 18),
+                 350: (400, -0.040, 6), 400: (500, -0.015, 16), 450: (500, -0.019, 17)}
+#: the nine cases' iterations as the README documents them, per DOLFINx minor version (each
+#: stack meshes and rounds differently)
+README_TABLE1_TOTALS = {"0.5": 138, "0.9": 147, "0.11": 152}
+README_TABLE1_TOTAL = README_TABLE1_TOTALS[".".join(compat.DOLFINX_VERSION.split(".")[:2])]
+README_E1000 = (1500, -0.045, 17)
 
 
 def test_table1_as_the_readme_claims(shared_tmp):
     """The README's Table 1 at its settings (mesh size 0.6, same-mesh targets, default
     options), all nine cases and true E = 1000 from 1500: every case within the claimed
-    0.1 % and converged; the nine cases' iterations within 10 % of the documented 168 and
-    the E = 1000 case's within 10 % of its 18. (About 20 s serially; on 0.5.2 every figure
-    of the README is reproduced to its printed digits, on 2 ranks too. The wheel's 0.11 stack
-    meshes differently and takes 167 iterations, 24-39 per case.)
+    0.1 % and converged; the nine cases' iterations within 10 % of the count the README
+    documents for this DOLFINx (138 on 0.5.2, 147 on 0.9, 152 on 0.11) and the E = 1000
+    case's within 10 % of its 17. (About 20 s serially.)
 
     Also: table1.json, the histories, the markdown beside the paper's and the plot."""
     comm = MPI.COMM_WORLD
@@ -760,7 +762,9 @@ def test_noisy_targets_recovered_with_polynomial_forces(md):
     res = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=4))
     assert res.reason == "converged", res.reason
     assert abs(res.E["inner"] / 100.0 - 1) < 0.05, res.E
-    assert res.iterations < 150
+    # 159 measured since the force step's Gauss–Newton curvature is measured (a stricter,
+    # unit-free stop; before: < 150, with E 0.8 % further from the truth)
+    assert res.iterations < 200
     # the noise floor of the stopping rule stops sooner, at an E the data cannot tell apart
     floored = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=4,
                                            noise_fraction=0.1))

@@ -130,8 +130,15 @@ def test_eigen_rejects_bad_input(caplog):
         lb.laplace_beltrami_eigen(V, F, 4, mass="voronoi")
     with pytest.raises(SceneError, match="backend"):
         lb.laplace_beltrami_eigen(V, F, 4, backend="trimesh")
-    with caplog.at_level(logging.WARNING, logger="femreg_fenicsx.laplace_beltrami"):
-        lb.laplace_beltrami_eigen(V, F, 3)  # cuts the l = 1 triplet
+    # the handler on the logger itself: femreg's CLI (run in-process by other tests) stops
+    # the package logger from propagating to the root, where caplog listens
+    logger = logging.getLogger("femreg_fenicsx.laplace_beltrami")
+    logger.addHandler(caplog.handler)
+    try:
+        with caplog.at_level(logging.WARNING, logger="femreg_fenicsx.laplace_beltrami"):
+            lb.laplace_beltrami_eigen(V, F, 3)  # cuts the l = 1 triplet
+    finally:
+        logger.removeHandler(caplog.handler)
     assert "cuts through" in caplog.text
 
 

@@ -220,6 +220,24 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return np.linalg.eigh(M)[1][:, :, -1]
 
 
+def _check_closed(F: np.ndarray) -> None:
+    """Refuse open surfaces, which the quadric fit cannot denoise without bias: the fit is
+    one-sided at the boundary and has too few neighbours at its corners (a box's top face).
+    (Sharp edges of closed surfaces are not detected: on noisy targets facets meet at large
+    angles everywhere; a quadric rounds real creases off.)"""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(E, axis=0, return_counts=True)
+    n_open = int(np.sum(counts == 1))
+    if n_open:
+        raise TargetError(
+            f"jet_denoise: the surface is open ({n_open} boundary edges): the quadric fit is "
+            "one-sided at its boundary and biased there, with too few neighbours at its "
+            "corners; denoise a closed surface (e.g. the whole organ or body surface), or do "
+            "not denoise this one (radius 0) and estimate with a smooth force basis "
+            "(force_basis='polynomial' or 'laplace-beltrami') and noise_fraction=0.1, which "
+            "average the noise themselves")
+
+
 def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
                 return_normals: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Denoise a triangle surface by local quadric ("jet", as CGAL's ``jet_smooth_point_set``)
@@ -247,6 +265,7 @@ def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
     V = np.asarray(V, dtype=float)
     F = np.asarray(F)
     n = len(V)
+    _check_closed(F)
     edges = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
     h = float(np.linalg.norm(V[edges[:, 0]] - V[edges[:, 1]], axis=1).mean())
     rings = max(1, int(np.ceil(radius / h)))

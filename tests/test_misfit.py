@@ -555,3 +555,42 @@ def test_denoised_target_carries_fitted_normals():
     assert den.smoothed(1).closed
     with pytest.raises(TargetError, match="normals"):
         TargetSurface("s", t.vertices, t.triangles, normals=np.ones((3, 3)))
+
+
+def test_denoising_an_open_surface_is_refused_with_what_to_do(box_mesh, box_scene):
+    """The layered box's top face is an open target surface: denoising it is refused (the
+    quadric fit is one-sided at the boundary and ran out of neighbours at the corners) with
+    a message saying what to do instead; a closed surface of the same mesh denoises."""
+    fp = ForwardProblem(box_scene, box_mesh)
+    nodes = fp.surfaces["top_face"]
+    top = TargetSurface(name="top_face", vertices=nodes.coords,
+                        triangles=fp.surface_triangles("top_face"), closed=False)
+    with pytest.raises(TargetError, match=r"open \(\d+ boundary edges\).*radius 0"):
+        top.denoised(0.75)
+    V, F = _icosphere_like()
+    closed = TargetSurface(name="ball", vertices=V, triangles=F)
+    assert np.all(np.isfinite(closed.denoised(0.5).vertices))
+    fp.destroy()
+
+
+def _icosphere_like():
+    """A closed triangulated sphere of radius 2 (octahedron refined three times)."""
+    V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+    F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5],
+                  [0, 3, 5]])
+    for _ in range(3):
+        mid = {}
+        newF = []
+        Vl = list(V)
+        for tri in F:
+            m = []
+            for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+                key = (min(a, b), max(a, b))
+                if key not in mid:
+                    mid[key] = len(Vl)
+                    Vl.append((V[a] + V[b]) / 2)
+                m.append(mid[key])
+            newF += [[tri[0], m[0], m[2]], [m[0], tri[1], m[1]], [m[2], m[1], tri[2]],
+                     [m[0], m[1], m[2]]]
+        V, F = np.array(Vl), np.array(newF)
+    return 2 * V / np.linalg.norm(V, axis=1)[:, None], F

@@ -56,7 +56,8 @@ from femreg_fenicsx.misfit import (
     residuals,
 )
 
-__all__ = ["Evaluation", "ProfiledLnE", "RIGID_CONTROLS", "ReducedFunctional", "polynomial_basis"]
+__all__ = ["Evaluation", "ProfiledLnE", "RIGID_CONTROLS", "ReducedFunctional", "polynomial_basis",
+           "residual_noise_estimate"]
 
 #: rigid-body coefficients that become controls on floating scenes
 RIGID_CONTROLS = {"none": 0, "translations": 3, "all": 6}
@@ -137,6 +138,51 @@ class ProfiledLnE:
     def theta_std(self, sigma: float) -> np.ndarray:
         """Linearized standard deviation of each parameter control θ (its own units)."""
         return sigma * np.sqrt(np.maximum(self.theta_inverse_curvature, 0.0))
+
+    @property
+    def n_parameters(self) -> int:
+        """The number of parameters the joint model fits: the numerical rank of JᵀJ (free
+        ln E, force coefficients, rigid coefficients, θ) — the p of
+        :func:`residual_noise_estimate`."""
+        H = np.asarray(self.hessian, dtype=float)
+        if H.size == 0:
+            return 0
+        w = np.linalg.eigvalsh(0.5 * (H + H.T))
+        return int(np.sum(w > 1e-12 * max(float(w.max()), 0.0)))
+
+    def noise_level(self, phi: float, n_residuals: int, noise: float | None = None) -> float:
+        """The residual standard deviation the uncertainty is computed for: ``noise`` when
+        given (a known noise level of the targets' normal distance), else
+        :func:`residual_noise_estimate` of the final misfit Φ over ``n_residuals`` distance
+        residuals (one per moving vertex) with :attr:`n_parameters` fitted."""
+        if noise is not None:
+            return float(noise)
+        return residual_noise_estimate(phi, n_residuals, self.n_parameters)
+
+    def std_of(self, phi: float, n_residuals: int, noise: float | None = None) -> np.ndarray:
+        """:meth:`std` for the noise level of :meth:`noise_level`."""
+        return self.std(self.noise_level(phi, n_residuals, noise))
+
+
+def residual_noise_estimate(phi: float, n_residuals: int, n_params: int) -> float:
+    """σ̂ = sqrt(2Φ / (N − p)): the standard deviation of independent residuals estimated
+    from a least-squares minimum Φ = ½ Σ r² over N residuals with p fitted parameters (the
+    unbiased variance of linear regression; the RMS sqrt(2Φ / N) is smaller by
+    sqrt((N − p) / N)). N is the number of distance residuals (one per moving vertex: only
+    the normal component of a target's 3-D noise enters a distance). Not collective.
+
+    Raises:
+        FemregError: N ≤ p (no residual degrees of freedom left to estimate σ from) or a
+            negative or non-finite Φ.
+    """
+    if not (np.isfinite(phi) and phi >= 0):
+        raise FemregError(f"residual noise estimate: phi = {phi!r}, expected a finite number >= 0")
+    dof = int(n_residuals) - int(n_params)
+    if dof <= 0:
+        raise FemregError(f"residual noise estimate: {n_residuals} residuals for {n_params} "
+                          "parameters leave no degree of freedom to estimate the noise from; "
+                          "give the noise level")
+    return float(np.sqrt(2.0 * phi / dof))
 
 
 class ReducedFunctional:

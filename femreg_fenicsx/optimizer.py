@@ -37,8 +37,11 @@ Either way a run also stops when no descent direction is found or after
 ``max_iterations``.
 
 Every accepted iterate is recorded and written as it goes (``history.jsonl`` and an atomic
-``state.npz`` checkpoint), so a killed run keeps all finished iterations and
-``resume=True`` continues from the last one (with a fresh L-BFGS memory).
+``state.npz`` checkpoint), so a killed run keeps all finished iterations; every evaluation
+L-BFGS-B received and every stopping decision goes to ``evaluations.log`` (:class:`_EvalLog`),
+and ``resume=True`` replays the checkpoint's trial from its start with those answers (no
+solves) and continues, so it ends where the uninterrupted run ends (serially to the last
+digits; without a log, from the checkpoint with a fresh L-BFGS memory).
 """
 
 from __future__ import annotations
@@ -51,7 +54,9 @@ import json
 import logging
 import math
 import os
+import struct
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -369,6 +374,156 @@ class _Recorder:
             tmp.unlink(missing_ok=True)
 
 
+_LOG_MAGIC = b"FRE1"
+_LOG_HEAD = struct.Struct("<4sQI")  # magic, payload length, crc32 of the payload
+
+
+class _EvalLog:
+    """Every evaluation L-BFGS-B received and every stopping decision, appended to
+    ``evaluations.log`` as it goes, so that a resumed run replays its trial exactly.
+
+    Events, in the order the optimizer made them: ``trial`` (a trial's start: its x and
+    iteration count), ``scales`` (s_len, s_f, s_phi, s_c, s_theta, h_c), ``eval`` (the z
+    L-BFGS-B asked for, the scaled Φ and ∇Φ it got), ``decide`` (a stopping-rule answer)
+    and ``value`` (a Φ the alternation compared). Each is a frame (magic, length, CRC-32,
+    JSON header + float64 arrays) appended, flushed and fsync'ed by rank 0, so a run
+    killed mid-write leaves a cut last frame, which reading drops (and truncates). The
+    log grows by about 2 (size of z) doubles per evaluation: bounded by the evaluations
+    the run makes. On resume rank 0 reads it and broadcasts it; :meth:`peek` then hands
+    the recorded events back in order until the log ends or the optimizer asks for
+    something else (a diverging replay, logged: the log is cut there and the run
+    evaluates for real from that point).
+    """
+
+    def __init__(self, outdir: Path | None, comm: MPI.Comm, resume: bool) -> None:
+        self.comm = comm
+        self.path = None if outdir is None else outdir / "evaluations.log"
+        self.events: list[dict[str, Any]] = []
+        self.offsets: list[int] = []
+        self.pos = 0
+        self.replayed = 0
+        if self.path is None:
+            return
+        if resume:
+            self.events, self.offsets = on_rank0(comm, f"reading {str(self.path)!r}",
+                                                 self._read)
+        else:
+            with collective(comm, f"writing {str(self.path)!r}"):
+                if comm.rank == 0:
+                    self.path.write_bytes(b"")
+
+    @property
+    def replaying(self) -> bool:
+        return self.pos < len(self.events)
+
+    def _read(self) -> tuple[list[dict[str, Any]], list[int]]:
+        if not self.path.is_file():
+            log.warning("%s does not exist (an older femreg?): the resumed run restarts "
+                        "L-BFGS-B at the checkpoint (not an exact resume)", self.path)
+            self.path.write_bytes(b"")
+            return [], []
+        data = self.path.read_bytes()
+        events, offsets, k = [], [], 0
+        while k + _LOG_HEAD.size <= len(data):
+            magic, n, crc = _LOG_HEAD.unpack_from(data, k)
+            body = data[k + _LOG_HEAD.size:k + _LOG_HEAD.size + n]
+            if magic != _LOG_MAGIC or len(body) != n or zlib.crc32(body) != crc:
+                break
+            head, _, raw = body.partition(b"\n")
+            ev = json.loads(head)
+            arrays, a = ev.pop("_arrays"), 0
+            for name, size in arrays:
+                ev[name] = np.frombuffer(raw, dtype="<f8", count=size, offset=8 * a).copy()
+                a += size
+            events.append(ev)
+            offsets.append(k)
+            k += _LOG_HEAD.size + n
+        if k < len(data):
+            log.warning("%s: dropping a cut or damaged tail (%d bytes)", self.path,
+                        len(data) - k)
+            self._truncate(k)
+        return events, offsets
+
+    def _truncate(self, k: int) -> None:
+        with open(self.path, "r+b") as f:
+            f.truncate(k)
+            f.flush()
+            os.fsync(f.fileno())
+
+    def seek_trial(self, trial: int) -> bool:
+        """Position the replay at the last start of ``trial`` (False: the log has none)."""
+        starts = [i for i, ev in enumerate(self.events)
+                  if ev["tag"] == "trial" and ev["trial"] == trial]
+        if not starts:
+            self.pos = len(self.events)
+            return False
+        self.pos = starts[-1]
+        return True
+
+    def peek(self, tag: str) -> dict[str, Any] | None:
+        """The next recorded event if it is a ``tag`` one; None at the end of the log (or
+        on a different one: the replay diverged, see :meth:`diverge`)."""
+        if not self.replaying:
+            return None
+        ev = self.events[self.pos]
+        if ev["tag"] != tag:
+            self.diverge(f"the optimizer asks for a {tag!r} event, the log has {ev['tag']!r}")
+            return None
+        return ev
+
+    def advance(self) -> None:
+        self.pos += 1
+        self.replayed += 1
+        if not self.replaying:
+            log.info("replayed %d recorded events: continuing with real evaluations",
+                     self.replayed)
+
+    def diverge(self, why: str) -> None:
+        log.warning("exact resume: the replay diverged after %d events (%s); evaluating for "
+                    "real from here", self.replayed, why)
+        if self.path is not None:
+            with collective(self.comm, f"writing {str(self.path)!r}"):
+                if self.comm.rank == 0:
+                    self._truncate(self.offsets[self.pos])
+        del self.events[self.pos:], self.offsets[self.pos:]
+
+    def put(self, tag: str, arrays: dict[str, np.ndarray] | None = None, **scalars: Any) -> None:
+        if self.path is None or self.replaying:
+            return
+        arrays = {k: np.ascontiguousarray(v, dtype="<f8").ravel() for k, v in
+                  (arrays or {}).items()}
+        head = json.dumps({"tag": tag, **scalars,
+                           "_arrays": [[k, int(v.size)] for k, v in arrays.items()]})
+        body = head.encode() + b"\n" + b"".join(v.tobytes() for v in arrays.values())
+        with collective(self.comm, f"writing {str(self.path)!r}"):
+            if self.comm.rank == 0:
+                with open(self.path, "ab") as f:
+                    f.write(_LOG_HEAD.pack(_LOG_MAGIC, len(body), zlib.crc32(body)) + body)
+                    f.flush()
+                    os.fsync(f.fileno())
+
+    def replay(self, tag: str, compute: Callable[[], Any]) -> Any:
+        """A recorded scalar (a stopping decision, a Φ) in replay, else ``compute()``
+        recorded."""
+        ev = self.peek(tag)
+        if ev is not None:
+            self.advance()
+            return ev["v"]
+        v = compute()
+        self.put(tag, v=v if isinstance(v, bool | float) else
+                 (bool(v) if isinstance(v, np.bool_) else float(v)))
+        return v
+
+
+def _same_point(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two requested points equal (bitwise, or to 1e-13 relative)."""
+    if a.shape != b.shape:
+        return False
+    if np.array_equal(a, b):
+        return True
+    return bool(np.linalg.norm(a - b) <= 1e-13 * max(np.linalg.norm(a), 1e-300))
+
+
 def _fingerprint(rf: ReducedFunctional, opts: EstimateOptions) -> dict[str, Any]:
     """What defines an estimation problem, to refuse resuming another one: digests of the
     scene and the options (all but ``max_iterations``, which a resumed run may raise), and
@@ -612,6 +767,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         raise FemregError("estimate: give at most one of resume and overwrite")
     rec = _Recorder(out, comm, resume, overwrite=overwrite,
                     fingerprint=_fingerprint(rf, opts) if out is not None else None)
+    elog = _EvalLog(out, comm, resume)
     t_start = time.perf_counter()
     E_ref = rf.fp.scene.reference.E
     E_min = opts.E_min_ratio * E_ref
@@ -628,15 +784,30 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         start_trial = int(st["trial"])
         x_start = np.asarray(st["x"], dtype=float)
         trials = json.loads(str(st["trials"]))
-        log.info("resuming at iteration %d (trial %d)", counter["it"], start_trial + 1)
+        counter["on_disk"] = counter["it"]
+        if elog.seek_trial(start_trial):  # exact: replay the trial from its start
+            log.info("resuming at iteration %d (trial %d): replaying the trial from its start "
+                     "with its %d recorded events", counter["it"], start_trial + 1,
+                     len(elog.events) - elog.pos)
+        else:
+            log.warning("resuming at iteration %d (trial %d) without a record of the trial's "
+                        "evaluations: L-BFGS-B restarts at the checkpoint with an empty "
+                        "memory (not an exact resume)", counter["it"], start_trial + 1)
 
     x = None
     reason = "not started"
     prof = None
     for trial in range(start_trial, n_trials):
         t_trial = time.perf_counter()
-        it_trial0 = counter["it"]
-        if x_start is not None and trial == start_trial:
+        ev = elog.peek("trial")
+        if ev is not None and ev["trial"] != trial:
+            elog.diverge(f"the log starts trial {ev['trial'] + 1}, the run trial {trial + 1}")
+            ev = None
+        if ev is not None:  # exact resume: the trial's recorded start
+            counter["it"] = int(ev["it0"])
+            x = ev["x"].copy()
+            elog.advance()
+        elif x_start is not None and trial == start_trial:
             x = x_start
         elif trial == 0 and x0 is not None:
             x = np.asarray(x0, dtype=float).copy()
@@ -650,8 +821,11 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                   else np.zeros(rf.n_F))
             E0 = rf.initial_controls()[rf.E_slice] if E_init is None else E_init
             x = rf.join(E0, f0, theta=theta)
+        if ev is None:
+            elog.put("trial", {"x": x}, trial=trial, it0=counter["it"])
+        it_trial0 = counter["it"]
         x, reason, prof = _one_trial(rf, opts, x, trial, rec, counter, t_start, E_min, trials,
-                                     on_iteration)
+                                     on_iteration, elog)
         trials.append({"trial": trial + 1, "E": _E_dict(rf, x), "iterations":
                        counter["it"] - it_trial0, "reason": reason,
                        "seconds": time.perf_counter() - t_trial})
@@ -868,8 +1042,10 @@ def _scene_length(rf: ReducedFunctional) -> float:
 def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, trial: int,
                rec: _Recorder, counter: dict[str, Any], t_start: float, E_min: float,
                trials: list[dict[str, Any]],
-               on_iteration: Callable[[dict[str, Any]], None] | None
+               on_iteration: Callable[[dict[str, Any]], None] | None,
+               elog: _EvalLog | None = None
                ) -> tuple[np.ndarray, str, ProfiledLnE | None]:
+    elog = elog or _EvalLog(None, rf.fp.comm, False)
     scaled = opts.variables == "scaled"
     x_rest = x.copy()
     x_rest[rf.F_slice] = 0.0
@@ -913,6 +1089,21 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     # parameter controls in units of their starting values (1 where that is 0)
     t0 = np.abs(x[rf.theta_slice])
     s_theta = np.where(t0 > 0, t0, 1.0)
+    # an exact resume replays with the recorded scales (recomputed: they should agree)
+    ev = elog.peek("scales")
+    if ev is not None:
+        now = [s_len, s_f, s_phi, *np.atleast_1d(s_c), *s_theta, *np.atleast_1d(h_c)]
+        was = [ev["s_len"], ev["s_f"], ev["s_phi"], *ev["s_c"], *ev["s_theta"], *ev["h_c"]]
+        if len(now) != len(was) or not _same_point(np.array(now, float), np.array(was)):
+            log.warning("exact resume: the trial's scales recomputed differ from the recorded "
+                        "ones (%s vs %s); replaying with the recorded ones", now, was)
+        s_len, s_f, s_phi = ev["s_len"], ev["s_f"], ev["s_phi"]
+        s_c, s_theta, h_c = ev["s_c"].copy(), ev["s_theta"].copy(), ev["h_c"].copy()
+        elog.advance()
+    else:
+        elog.put("scales", {"s_c": np.atleast_1d(s_c), "s_theta": s_theta,
+                            "h_c": np.atleast_1d(h_c)},
+                 s_len=float(s_len), s_f=float(s_f), s_phi=float(s_phi))
     if opts.mode == "joint":
         blocks = ["EF"]
     else:
@@ -920,10 +1111,13 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                   if (b == "F" and rf.n_F) or (b == "E" and (rf.n_E or rf.n_theta))]
 
     comm = rf.fp.comm
+    on_disk = counter.get("on_disk", -1)  # the iterations a resumed run has recorded
 
     def record(xk: np.ndarray, block: str, advance: bool = True) -> None:
-        phi, g = rf.value_and_gradient(xk)
         counter["it"] += int(advance)
+        if advance and counter["it"] <= on_disk:
+            return  # replayed: its record is in the history already
+        phi, g = rf.value_and_gradient(xk)
         E = _E_dict(rf, xk)
         E_ref = rf.fp.scene.reference.E
         r = {"iteration": counter["it"], "trial": trial + 1, "block": block, "phi": phi,
@@ -947,6 +1141,20 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         state = {"x": x_base.copy(), "n": 0}
 
         def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+            z = np.array(z, dtype=float, copy=True)
+            ev = elog.peek("eval")
+            if ev is not None:  # exact resume: the recorded answer at the recorded point
+                same = comm.allreduce(int(_same_point(z, ev["z"])), op=MPI.MIN)
+                if same:
+                    elog.advance()
+                    if ev["failed"]:
+                        counter["newton_failures"] = counter.get("newton_failures", 0) + 1
+                    else:
+                        state["phi_max"] = max(state.get("phi_max", ev["phi"]), ev["phi"])
+                        state["grad"] = ev["g"].copy()
+                    return ev["phi"], ev["g"].copy()
+                elog.diverge(f"L-BFGS-B asks for another point, |dz| = "
+                             f"{np.linalg.norm(z - ev['z']) if z.shape == ev['z'].shape else -1:.3e}")
             xz = var.x_of(z, x_base)
             try:
                 phi, g = rf.value_and_gradient(xz)
@@ -955,17 +1163,21 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                 if counter["newton_failures"] > 20 or "grad" not in state:
                     raise
                 log.warning("a trial step failed (%s): the line search backs off", err)
-                return 10.0 * state["phi_max"] + 1.0, state["grad"]
+                phi = 10.0 * state["phi_max"] + 1.0
+                elog.put("eval", {"z": z, "g": state["grad"]}, phi=float(phi), failed=True)
+                return phi, state["grad"]
             phi = phi / s_phi
             state["phi_max"] = max(state.get("phi_max", phi), phi)
             state["grad"] = var.grad_z(xz, g) / s_phi
+            elog.put("eval", {"z": z, "g": state["grad"]}, phi=float(phi), failed=False)
             return phi, state["grad"].copy()
 
         def callback(zk: np.ndarray, *args: Any) -> None:
             xk = var.x_of(zk, x_base)
             state["x"], state["n"] = xk, state["n"] + 1
             record(xk, block)
-            if _converged(rf, opts, xk, rf.gradient(xk), dtn, s_f, s_len, basis, s_theta, h_c):
+            if elog.replay("decide", lambda: _converged(rf, opts, xk, rf.gradient(xk), dtn,
+                                                        s_f, s_len, basis, s_theta, h_c)):
                 raise _Stop("converged")
             if counter["it"] >= opts.max_iterations:
                 raise _Stop("max_iterations")
@@ -992,7 +1204,8 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         nonlocal x
         if not (rec.records and rec.records[-1]["trial"] == trial + 1):
             record(x, "initial", advance=False)  # the starting point of a trial
-        if _converged(rf, opts, x, rf.gradient(x), dtn, s_f, s_len, basis, s_theta, h_c):
+        if elog.replay("decide", lambda: _converged(rf, opts, x, rf.gradient(x), dtn, s_f,
+                                                    s_len, basis, s_theta, h_c)):
             return x, "converged"
         stalls = 0
         while True:
@@ -1001,13 +1214,14 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                 if remaining <= 0:
                     return x, "max_iterations"
                 maxiter = remaining if opts.mode == "joint" else min(opts.block_iterations, remaining)
-                phi_before = rf(x)
+                phi_before = elog.replay("value", lambda x=x: rf(x))
                 x, n, msg = run_block(block, x, maxiter)
                 if msg in ("converged", "max_iterations"):
                     return x, msg
                 if opts.mode == "joint":
                     return x, msg
-                stalls = stalls + 1 if (n == 0 or rf(x) >= phi_before) else 0
+                stalls = stalls + 1 if (n == 0 or elog.replay("value", lambda x=x: rf(x))
+                                        >= phi_before) else 0
                 if stalls >= len(blocks):
                     return x, "no descent direction"
 

@@ -264,7 +264,7 @@ def _options(args: argparse.Namespace) -> Any:
                            max_iterations=args.max_iterations, two_trial=args.two_trial,
                            block_iterations=args.block_iterations,
                            force_basis=args.force_basis, force_degree=args.force_degree,
-                           force_modes=args.force_modes,
+                           force_modes=args.force_modes, noise=args.noise_level,
                            noise_fraction=_noise_fraction(args))
 
 
@@ -398,7 +398,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     for name, e in res.E.items():
         std = (res.lnE_std or {}).get(name)
         _say(f"  E[{name}] = {e:.6g}  (E/E_ref = {res.E_ratio[name]:.6g})"
-             + (f"  ± {100 * std:.2g} % (1σ, linearized)" if std is not None else ""))
+             + (f"  ± {100 * std:.2g} % (1σ, linearized, noise {res.noise_level:.3g} "
+                f"{res.noise_source})" if std is not None else ""))
     for name, v in res.parameters.items():
         std = (res.parameter_std or {}).get(name)
         _say(f"  {name} = {v:.6g}" + (f"  ± {std:.2g} (1σ, linearized)" if std is not None
@@ -536,6 +537,10 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force-modes", type=int, default=25, metavar="K",
                    help="eigenfunctions per force boundary of the Laplace-Beltrami basis "
                         "(default 25)")
+    p.add_argument("--noise-level", type=_finite, default=None, metavar="SIGMA",
+                   help="noise level of the targets (a length) for the reported standard "
+                        "deviations of E (default: estimated from the final residuals, "
+                        "which reads 0.6-0.75x low on noisy spheres)")
     p.add_argument("--noise-fraction", type=_finite, default=None, metavar="K",
                    help="for noisy targets: stop once the remaining steps are below K times "
                         "the uncertainty the residuals leave (e.g. 0.1; default 0, and 0.1 for "

@@ -106,6 +106,10 @@ class EstimateOptions:
     #: (d + 1)² spans what polynomials of degree d do: 25 ≈ degree 4)
     force_modes: int = 25
     noise_fraction: float = 0.0
+    #: noise level of the targets' normal distance for the reported standard deviations
+    #: (None: estimated from the final residuals as sqrt(2Φ/(N − p)), measured 0.6–0.75×
+    #: the true level on noisy spheres)
+    noise: float | None = None
     #: bounds of parameter controls (``ReducedFunctional(parameters=...)``) by parameter
     #: name; a parameter not listed is unbounded
     parameter_bounds: dict[str, tuple[float | None, float | None]] = dataclasses.field(
@@ -147,6 +151,10 @@ class EstimateOptions:
                 and math.isfinite(self.noise_fraction)):
             raise SceneError(f"noise_fraction = {self.noise_fraction!r}, expected a number >= 0")
         self.noise_fraction = float(self.noise_fraction)
+        if self.noise is not None:
+            if not (is_real(self.noise) and self.noise > 0 and math.isfinite(self.noise)):
+                raise SceneError(f"noise = {self.noise!r}, expected a number > 0 or None")
+            self.noise = float(self.noise)
         for name in ("block_iterations", "max_iterations", "maxcor"):
             v = getattr(self, name)
             if not is_integer(v) or v < 1:
@@ -192,8 +200,16 @@ class EstimationResult:
     timings: dict[str, float]
     trials: list[dict[str, Any]]
     #: linearized standard deviation of ln E per free subdomain, the forces profiled out,
-    #: for residuals of the final RMS distance (a force basis only; None with nodal forces)
+    #: for residuals of standard deviation ``noise_level`` (a force basis only; None with
+    #: nodal forces)
     lnE_std: dict[str, float] | None = None
+    #: the same for E / E_ref (lnE_std × E / E_ref)
+    E_ratio_std: dict[str, float] | None = None
+    #: the residual standard deviation used: EstimateOptions.noise ("given") or
+    #: sqrt(2Φ/(N − p)) of the final residuals ("estimated"; measured 0.6–0.75× the true
+    #: noise on noisy spheres, so the stds are then lower bounds)
+    noise_level: float | None = None
+    noise_source: str | None = None
     #: why the estimate is not trustworthy (empty: none found); see :func:`trust_warnings`
     warnings: list[str] = dataclasses.field(default_factory=list)
     #: the estimate's own discretization error, from :func:`discretization_check` (None:
@@ -832,12 +848,23 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     ev = rf.evaluate(x)
     E_all, _ = rf.split(x)
     E = {s.name: float(e) for s, e in zip(rf.fp.scene.subdomains, E_all)}
-    lnE_std = parameter_std = correlations = None
+    lnE_std = parameter_std = correlations = E_ratio_std = sigma = None
+    no_sigma = []
     if prof is not None:
-        lnE_std = {name: float(v) for name, v in zip(rf.E_names, prof.std(ev.rms))}
+        if opts.noise is not None or ev.n_vertices > prof.n_parameters:
+            sigma = prof.noise_level(ev.phi, ev.n_vertices, opts.noise)
+        else:
+            no_sigma.append(f"no standard deviations: {prof.n_parameters} fitted parameters "
+                            f"against {ev.n_vertices} residuals leave no noise estimate (give "
+                            "the targets' noise level, EstimateOptions(noise=...))")
+    if sigma is not None:
+        lnE_std = {name: float(v) for name, v in zip(rf.E_names, prof.std(sigma))}
+        E_ratio_std = {name: float(x[rf.E_slice][k] / rf.fp.scene.reference.E * lnE_std[name])
+                       for k, name in enumerate(rf.E_names)}
         if rf.n_theta:
             parameter_std = {name: float(v)
-                             for name, v in zip(rf.theta_names, prof.theta_std(ev.rms))}
+                             for name, v in zip(rf.theta_names, prof.theta_std(sigma))}
+    if prof is not None:
         labels = [f"ln E[{n}]" for n in rf.E_names] + rf.theta_names
         C = prof.correlation
         correlations = {f"{labels[i]} ~ {labels[j]}": float(C[i, j])
@@ -845,12 +872,16 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                         if abs(C[i, j]) > CORRELATION_LIMIT}
     warnings = trust_warnings(rf, x, reason, ev.rms, E_min, lnE_std,
                               parameter_bounds=opts.parameter_bounds, correlations=correlations)
+    warnings += no_sigma
     for w in warnings:
         log.warning("not trustworthy: %s", w)
     return EstimationResult(
         E=E, E_ratio={k: v / E_ref for k, v in E.items()}, x=x, phi=ev.phi,
         rms_error=ev.rms, iterations=counter["it"], reason=reason, history=rec.records,
-        lnE_std=lnE_std, warnings=warnings, parameters=rf.parameters_of(x),
+        lnE_std=lnE_std, E_ratio_std=E_ratio_std, noise_level=sigma,
+        noise_source=None if sigma is None else ("given" if opts.noise is not None
+                                                 else "estimated"),
+        warnings=warnings, parameters=rf.parameters_of(x),
         parameter_std=parameter_std, correlations=correlations,
         timings={"total_s": counter["elapsed0"] + time.perf_counter() - t_start,
                  **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,

@@ -7,6 +7,7 @@ import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialis
 
 import dataclasses
 import json
+import contextlib
 import logging
 
 from mpi4py import MPI
@@ -166,13 +167,26 @@ def test_exact_resume_alternating(md, shared_tmp):
     _check_kills(md, shared_tmp, opts, (3, 8))
 
 
+@contextlib.contextmanager
+def _captured(caplog, level):
+    """caplog on the optimizer's logger itself: femreg's CLI, run in-process by other test
+    files, stops the package logger from propagating to the root, where caplog listens."""
+    logger = logging.getLogger("femreg_fenicsx.optimizer")
+    logger.addHandler(caplog.handler)
+    try:
+        with caplog.at_level(level, logger="femreg_fenicsx.optimizer"):
+            yield
+    finally:
+        logger.removeHandler(caplog.handler)
+
+
 def test_exact_resume_any_ranks(md, shared_tmp, caplog):
     """Under COMM_WORLD (run with mpirun -n 2): killed after 4 iterations. On several ranks
     the forward problem is not bitwise reproducible (PETSc sums off-rank contributions in
     message arrival order: two uninterrupted 2-rank runs of this case ended 1.5e-5 apart in
     E, in 34 and 35 iterations), so there the pure replay is exact and the rest is
     compared to the run-to-run spread (see _check_kills); the replay must never diverge."""
-    with caplog.at_level(logging.INFO, logger="femreg_fenicsx.optimizer"):
+    with _captured(caplog, logging.INFO):
         exact = _check_kills(md, shared_tmp, EstimateOptions(), (4,))
     assert not [r for r in caplog.records if "diverged" in r.getMessage()]
     if MPI.COMM_WORLD.size == 1 and compat.DOLFINX_VERSION.startswith(("0.5.", "0.11.")):
@@ -211,7 +225,7 @@ def test_resume_without_log_falls_back(md, shared_tmp, caplog):
     d = shared_tmp / "run"
     _run(md, EstimateOptions(max_iterations=5), outdir=d)
     (d / "evaluations.log").unlink()
-    with caplog.at_level(logging.WARNING, logger="femreg_fenicsx.optimizer"):
+    with _captured(caplog, logging.WARNING):
         res, _ = _run(md, EstimateOptions(), outdir=d, resume=True)
     assert any("not an exact resume" in r.getMessage() for r in caplog.records)
     assert res.reason == "converged" and res.E["inner"] == pytest.approx(100.0, rel=1e-3)

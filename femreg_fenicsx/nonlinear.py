@@ -84,8 +84,7 @@ class HyperelasticProblem(ForwardProblem):
             scene's ``law``).
         rtol, atol: Newton stops when |R| ≤ rtol |F_ext| + atol.
         max_iterations: Newton iterations per load step.
-        max_halvings: How often one failed load increment may be halved in a row (a converged
-            increment resets the count; at most ``MAX_LOAD_STEPS`` increments in all).
+        max_halvings: How often a failed load increment may be halved.
         kwargs: The rest of :class:`ForwardProblem`'s arguments (P1 or P2; the mixed u–p
             element and ``reuse="krylov"`` are for linear laws).
     """
@@ -222,18 +221,9 @@ class HyperelasticProblem(ForwardProblem):
         if prescribed is not None:
             scale = max(scale, self._stiffness_scale() * prescribed[2].norm())
         tol = self.rtol * scale + self.atol  # (1e4 × tol: the rounding floor accepted)
-        # halvings: consecutive failures of the current increment (reset by a success), so
-        # max_halvings bounds each failed step, not the whole load path; MAX_LOAD_STEPS
-        # bounds the path
-        step, done, halvings, n_steps = 1.0, 0.0, 0, 0
+        step, done, halvings = 1.0, 0.0, 0
         load = load_to.duplicate()
         while done < 1.0:
-            n_steps += 1
-            if n_steps > self.MAX_LOAD_STEPS:
-                load.destroy()
-                raise NewtonError(f"scene {self.scene.name!r}: Newton needed more than "
-                                  f"{self.MAX_LOAD_STEPS} load increments and reached load "
-                                  f"fraction {done:.4g}; E = {self.E_dict()}")
             s = min(1.0, done + step)
             load.set(0.0)
             load.axpy(1.0 - s, load_from)
@@ -249,13 +239,11 @@ class HyperelasticProblem(ForwardProblem):
             if ok:
                 x.destroy()
                 x, done = trial, s
-                step = min(2 * step, 1.0 - done) if step < 1.0 else step
-                halvings = 0
+                step = min(2 * step, 1.0 - done) if halvings else step
             else:
                 trial.destroy()
                 halvings += 1
                 if halvings > self.max_halvings:
-                    load.destroy()
                     n, where = self.inverted_cells(x)
                     raise NewtonError(
                         f"scene {self.scene.name!r}: Newton failed between load fractions "
@@ -267,9 +255,6 @@ class HyperelasticProblem(ForwardProblem):
                 log.info("Newton: %s; halving the load increment to %.3g", info, step)
         load.destroy()
         return x
-
-    #: load increments one continuation may take in all (successful or not)
-    MAX_LOAD_STEPS = 200
 
     def _stiffness_scale(self) -> float:
         return float(self.K.norm(PETSc.NormType.INFINITY))

@@ -67,7 +67,7 @@ import scipy.optimize
 from femreg_fenicsx.collective import collective, on_rank0
 from femreg_fenicsx.exceptions import FemregError, NewtonError, SceneError
 from femreg_fenicsx.forward import DirichletToNeumann
-from femreg_fenicsx.misfit import residual_jacobian, residuals
+from femreg_fenicsx.misfit import residuals, vertex_normals
 from femreg_fenicsx.reduced import ProfiledLnE, ReducedFunctional
 from femreg_fenicsx.scene import LOCKING_NU, is_integer, is_real
 
@@ -1007,53 +1007,32 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
     # noise floor: σ̂/√curvature is (a lower bound of) the standard deviation of ln E that the
     # residuals leave; a step far below it changes nothing that the data can tell
     floor = opts.noise_fraction * sigma / np.sqrt(np.maximum(curv, 1e-300))
-    if not np.all(steps < np.maximum(opts.lnE_step_tol, floor)):
-        return False
-    return _force_step_ok(rf, opts, x, g, dtn, s_f, basis, f_floor)
+    return bool(np.all(steps < np.maximum(opts.lnE_step_tol, floor)))
 
 
-def _force_step_ok(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
-                   dtn: DirichletToNeumann | None, s_f: float, basis: np.ndarray | None,
-                   floor: float) -> bool:
-    """The force criterion with its curvature measured (scaled stopping, displacement
-    variables): RMS(S ∂Φ/∂F) is the force-node step only where every force node is a moving
-    vertex on its target (Gauss–Newton curvature 1 per node); in general the step along that
-    gradient direction g_w is α g_w with α = |g_w|² / |J δu|², δu the response to the forces
-    S g_w (one re-solve). Checked last, once the cheaper criteria pass. Collective."""
-    if opts.stopping != "scaled" or dtn is None or rf.n_F == 0:
-        return True
+def _normal_jacobians(rf: ReducedFunctional, x: np.ndarray) -> dict[str, np.ndarray]:
+    """n nᵀ per owned moving vertex, n the unit vertex normal of the deformed moving surface
+    at x: the Gauss–Newton model of a distance residual for the stopping rule's scales.
+    Not the closest target triangle's normal (``residual_jacobian``): at a vertex lying on
+    a target vertex or edge — every force node after the Dirichlet start, every vertex at
+    a same-mesh optimum — which triangle is closest is a tie that the last bits of the
+    solve decide, so the scales would differ between runs and rank counts. Collective."""
     fp = rf.fp
-    gw = dtn.apply(g[rf.F_slice])
-    if basis is not None:
-        gw = basis @ (basis.T @ gw)
-    gg = float(gw @ gw)
-    if gg == 0.0:
-        return True
     ev = rf.evaluate(x)
-    b = fp.force_vector(rf.project_forces(dtn.apply(gw)))
-    du = fp.tangent_solve(b)
-    b.destroy()
-    uarr = fp.vertex_values(ev.u).reshape(-1, 3)
-    darr = fp.vertex_values(du).reshape(-1, 3)
-    du.destroy()
-    q = 0.0
+    out = {}
     for name, nodes in fp.surfaces.items():
-        J = residual_jacobian(nodes.local_coords() + uarr[nodes.blocks], rf.targets[name])
-        r = np.einsum("nij,nj->ni", J, darr[nodes.blocks])
-        q += float(np.sum(r * r))
-    q = fp.comm.allreduce(q, op=MPI.SUM)
-    alpha = gg / q if q > 0 else math.inf
-    return bool(alpha * math.sqrt(gg / len(gw)) < max(opts.f_step_tol * s_f, floor))
+        P = nodes.coords + fp.surface_displacement(ev.u, name)
+        n = vertex_normals(P, fp.surface_triangles(name))[nodes.positions]
+        out[name] = n[:, :, None] * n[:, None, :]
+    return out
 
 
 def _rigid_curvatures(rf: ReducedFunctional, x: np.ndarray) -> np.ndarray:
-    """Gauss–Newton curvature Σ_v |(∂d/∂p) r_k(v)|² of each rigid coefficient c_k at x (no
-    solve: the modes' vertex values). Collective."""
+    """Gauss–Newton curvature Σ_v |(n nᵀ) r_k(v)|² of each rigid coefficient c_k at x
+    (:func:`_normal_jacobians`; no solve: the modes' vertex values; N/3 per translation on a
+    sphere). Collective."""
     fp = rf.fp
-    ev = rf.evaluate(x)
-    uarr = fp.vertex_values(ev.u).reshape(-1, 3)
-    jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks], rf.targets[name])
-           for name, nodes in fp.surfaces.items()}
+    jac = _normal_jacobians(rf, x)
     h = np.zeros(rf.n_c)
     for k, mode in enumerate(rf._R):
         marr = fp.vertex_values(mode).reshape(-1, 3)

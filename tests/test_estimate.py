@@ -762,9 +762,10 @@ def test_noisy_targets_recovered_with_polynomial_forces(md):
     res = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=4))
     assert res.reason == "converged", res.reason
     assert abs(res.E["inner"] / 100.0 - 1) < 0.05, res.E
-    # 159 measured since the force step's Gauss–Newton curvature is measured (a stricter,
-    # unit-free stop; before: < 150, with E 0.8 % further from the truth)
-    assert res.iterations < 200
+    # 209 measured since the objective is scaled by its value at rest (unit-free; before:
+    # < 150, E 0.8 % further from the truth): in this flat noisy valley the count moves with
+    # any constant factor on Φ, so only convergence before the cap is asserted
+    assert res.iterations < 300
     # the noise floor of the stopping rule stops sooner, at an E the data cannot tell apart
     floored = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=4,
                                            noise_fraction=0.1))

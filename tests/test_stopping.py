@@ -1,6 +1,6 @@
 """The scaled stopping rule has no hidden units or scene assumptions: the same scene in mm
 instead of cm stops at the same iteration with the same E, and a scene whose force nodes
-carry no target (so the force step's curvature is not 1 per node) still converges."""
+carry no target still converges."""
 
 import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
 
@@ -30,7 +30,7 @@ def _spheres_run(msh, scale, basis):
 @pytest.mark.parametrize("basis, its_slack", [("nodal", 0), ("polynomial", 3)])
 def test_same_scene_in_mm_and_cm(sphere_msh, basis, its_slack):
     """Two spheres (mesh size 0.8) and their targets scaled by 10: E to 1e-4 and the same
-    iteration count (measured: nodal 19 and 19; polynomial 22 and 24). Before the objective
+    iteration count (measured: nodal 19 and 19, polynomial 24 and 24, E equal to 1e-12). Before the objective
     was made dimensionless (scaled by its value at rest) the nodal run stopped after 18 and
     8 iterations with E 2e-3 apart."""
     cm = _spheres_run(sphere_msh(0.8), 1.0, basis)
@@ -43,8 +43,8 @@ def test_same_scene_in_mm_and_cm(sphere_msh, basis, its_slack):
 
 def test_force_nodes_without_targets(box_mesh, box_scene):
     """The layered box loaded on its top face, which is not a moving surface (only the
-    interface and the sides are): the force nodes have no targets, so the force step is
-    judged with its measured Gauss–Newton curvature. Polynomial forces, zero initial forces
+    interface and the sides are): the force nodes have no targets. Polynomial forces, zero
+    initial forces
     (no target to move the force nodes onto), exact targets of a uniform pressure: from E 3x
     too low within 0.5 % (measured −0.05 %), from 2x too high within 2 % (−1.7 %: with no
     target on the loaded face, E and the forces trade off along a flat valley)."""

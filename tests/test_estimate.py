@@ -79,9 +79,9 @@ def _bcast_exists(path: Path) -> bool:
 #: true E -> (initial E, error in %, iterations); 168 iterations for the nine, and
 #: true E = 1000 from 1500: -0.045 % in 18 iterations.
 README_TABLE1_H = 0.6
-README_TABLE1 = {50: (100, -0.083, 20), 100: (200, -0.012, 22), 150: (200, -0.056, 10),
-                 200: (300, -0.073, 12), 250: (300, -0.012, 17), 300: (400, -0.009, 18),
-                 350: (400, -0.040, 6), 400: (500, -0.015, 16), 450: (500, -0.019, 17)}
+README_TABLE1 = {50: (100, -0.083, 20), 100: (200, -0.012, 23), 150: (200, -0.004, 17),
+                 200: (300, -0.073, 12), 250: (300, -0.011, 17), 300: (400, -0.009, 18),
+                 350: (400, -0.041, 6), 400: (500, -0.070, 8), 450: (500, -0.019, 17)}
 #: the nine cases' iterations as the README documents them, per DOLFINx minor version (each
 #: stack meshes and rounds differently)
 README_TABLE1_TOTALS = {"0.5": 138, "0.9": 147, "0.11": 152}

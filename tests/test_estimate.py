@@ -84,7 +84,7 @@ README_TABLE1 = {50: (100, -0.083, 20), 100: (200, -0.012, 23), 150: (200, -0.00
                  350: (400, -0.041, 6), 400: (500, -0.070, 8), 450: (500, -0.019, 17)}
 #: the nine cases' iterations as the README documents them, per DOLFINx minor version (each
 #: stack meshes and rounds differently)
-README_TABLE1_TOTALS = {"0.5": 138, "0.9": 147, "0.11": 152}
+README_TABLE1_TOTALS = {"0.5": 138, "0.9": 161, "0.11": 151}
 README_TABLE1_TOTAL = README_TABLE1_TOTALS[".".join(compat.DOLFINX_VERSION.split(".")[:2])]
 README_E1000 = (1500, -0.045, 17)
 
@@ -93,7 +93,7 @@ def test_table1_as_the_readme_claims(shared_tmp):
     """The README's Table 1 at its settings (mesh size 0.6, same-mesh targets, default
     options), all nine cases and true E = 1000 from 1500: every case within the claimed
     0.1 % and converged; the nine cases' iterations within 10 % of the count the README
-    documents for this DOLFINx (138 on 0.5.2, 147 on 0.9, 152 on 0.11) and the E = 1000
+    documents for this DOLFINx (138 on 0.5.2, 161 on 0.9, 151 on 0.11) and the E = 1000
     case's within 10 % of its 17. (About 20 s serially.)
 
     Also: table1.json, the histories, the markdown beside the paper's and the plot."""

@@ -101,3 +101,27 @@ def write_results(stem: Path | str, res: dict, markdown, plot, *, echo: bool = T
             print(text, flush=True)
             print(f"wrote {stem}.json/.md/.png", flush=True)
     comm.Barrier()
+
+
+def rerender(stem: Path | str, markdown, plot) -> None:
+    """``--report-only``: ``stem.md`` and ``stem.png`` again from an existing ``stem.json``,
+    on rank 0 (which prints the markdown)."""
+    if comm.rank == 0:
+        import json  # noqa: PLC0415
+
+        res = json.loads(Path(f"{stem}.json").read_text())
+        Path(f"{stem}.md").write_text(markdown(res))
+        plot(res, Path(f"{stem}.png"))
+        print(markdown(res), flush=True)
+
+
+def git_dirty() -> list[str] | None:
+    """``git status --porcelain`` lines of the package at start: HEAD alone does not name
+    the code when the working tree has uncommitted edits (None: no git)."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--", "femreg_fenicsx"],
+                             capture_output=True, text=True, check=True,
+                             cwd=Path(__file__).resolve().parent.parent).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return [ln for ln in out.splitlines() if ln.strip()]

@@ -62,7 +62,6 @@ from __future__ import annotations  # noqa: I001  (femreg_fenicsx must precede p
 import femreg_fenicsx  # noqa: F401  (first: the PyPI wheel must be initialised before petsc4py)
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -81,7 +80,7 @@ from femreg_fenicsx.forward import SOLVERS, _support_dofs, rigid_body_modes
 from femreg_fenicsx.report import markdown_table
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import default_env, machine_info, write_results  # noqa: E402
+from _machine import default_env, git_dirty, machine_info, rerender, write_results  # noqa: E402
 
 DEFAULT_H, QUICK_H = 0.23, 0.4
 E_TRUE, E_START, E_OUTER = 150.0, 200.0, 10.0
@@ -295,19 +294,6 @@ class Theirs:
         return J, dE, df
 
 
-def modified_package_files() -> list[str] | None:
-    """femreg_fenicsx/ files differing from the commit (the package is installed editable)."""
-    import subprocess  # noqa: PLC0415
-
-    try:
-        out = subprocess.run(["git", "status", "--porcelain", "--", "femreg_fenicsx"],
-                             capture_output=True, text=True, check=True,
-                             cwd=Path(__file__).resolve().parent.parent).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return [ln[3:] for ln in out.splitlines()]
-
-
 def agreement(a: tuple, b: tuple) -> dict[str, float]:
     """Relative differences of (J, dJ/dE, dJ/df) of theirs ``a`` against ours ``b``."""
     return {"J": rel_E(a[0], b[0]), "dE": rel_E(a[1], b[1]), "dF_max": rel_F(a[2], b[2]),
@@ -516,10 +502,7 @@ def main(argv: list[str] | None = None) -> int:
     env = args.env or default_env(with_closest_points=False)
     stem = args.out / f"adjoint_{env}"
     if args.report_only:
-        res = json.loads(Path(f"{stem}.json").read_text())
-        Path(f"{stem}.md").write_text(markdown(res))
-        plot(res, Path(f"{stem}.png"))
-        print(markdown(res), flush=True)
+        rerender(stem, markdown, plot)
         return 0
     if comm.size > 1:
         say("bench_adjoint.py runs on one rank")
@@ -532,7 +515,8 @@ def main(argv: list[str] | None = None) -> int:
 
     res = {"benchmark": "adjoint_side_by_side", "env": env, **machine_info(), "h": h,
            "repeats": repeats, "misfit": MISFIT, "tolerance": TOL}
-    res["package_files_modified"] = modified_package_files()
+    dirty = git_dirty()  # femreg_fenicsx/ files differing from the commit (editable install)
+    res["package_files_modified"] = None if dirty is None else [ln[3:] for ln in dirty]
     res["versions"]["dolfinx_adjoint"] = dolfinx_adjoint.__version__
     res["versions"]["pyadjoint_ad"] = version("pyadjoint-ad")
     res["versions"]["fenicsx_compat"] = version("fenicsx-compat")

@@ -44,7 +44,6 @@ import json
 import logging
 import math
 import os
-import subprocess
 import sys
 import time
 import warnings
@@ -63,7 +62,7 @@ from femreg_fenicsx.experiments import PAPER_TABLE1, table1_case
 from femreg_fenicsx.optimizer import EstimateOptions
 from femreg_fenicsx.report import markdown_table, write_json
 
-from _machine import default_env, machine_info, write_results  # shared with the other benchmarks
+from _machine import default_env, git_dirty, machine_info, write_results  # shared with the other benchmarks
 
 comm = MPI.COMM_WORLD
 GOAL, P1_BAR = 0.005, 0.01          # every case within 0.5 %, against P1's time for 1 %
@@ -98,18 +97,6 @@ def tmax(dt: float) -> float:
 def stamp() -> dict[str, object]:
     return {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
             "loadavg": list(os.getloadavg())}
-
-
-def git_dirty() -> list[str] | None:
-    """``git status --porcelain`` lines of the package at start: HEAD alone does not name
-    the code when the working tree has uncommitted edits."""
-    try:
-        out = subprocess.run(["git", "status", "--porcelain", "--", "femreg_fenicsx"],
-                             capture_output=True, text=True, check=True,
-                             cwd=Path(__file__).resolve().parent.parent).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return [ln for ln in out.splitlines() if ln.strip()]
 
 
 def key(el: str, go: int, h: float) -> str:

@@ -38,7 +38,6 @@ from __future__ import annotations  # noqa: I001  (femreg_fenicsx must precede p
 import femreg_fenicsx  # noqa: F401  (first: the PyPI wheel must be initialised before petsc4py)
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -83,7 +82,7 @@ def timed(fn, *args, **kwargs):
 
 # --- machine ----------------------------------------------------------------------------------
 
-from _machine import default_env, machine_info, write_results  # noqa: E402  (shared with the other benchmarks)
+from _machine import default_env, machine_info, rerender, write_results  # noqa: E402  (shared with the other benchmarks)
 
 # --- instrumentation: time spent in the closest-point misfit inside ReducedFunctional ---------
 
@@ -455,11 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     env = args.env or default_env()
     stem = args.out / f"gradient_{env}"
     if args.report_only:
-        if comm.rank == 0:
-            res = json.loads(Path(f"{stem}.json").read_text())
-            Path(f"{stem}.md").write_text(markdown(res))
-            plot(res, Path(f"{stem}.png"))
-            print(markdown(res), flush=True)
+        rerender(stem, markdown, plot)
         return 0
     res = {"benchmark": "gradient_two_spheres", "env": env, **machine_info(),
            "problem": {"E_true_inner": E_TRUE, "E_start_inner": E_START, "E_outer": 10.0,

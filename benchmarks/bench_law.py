@@ -75,7 +75,7 @@ def tmax(dt: float) -> float:
 
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _machine import default_env, machine_info, write_results  # noqa: E402  (shared with the other benchmarks)
+from _machine import default_env, machine_info, rerender, write_results  # noqa: E402  (shared with the other benchmarks)
 
 
 def stamp() -> dict[str, object]:
@@ -293,11 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     env = args.env or default_env()
     stem = args.out / f"law_{env}"
     if args.report_only:
-        if comm.rank == 0:
-            res = json.loads(Path(f"{stem}.json").read_text())
-            Path(f"{stem}.md").write_text(markdown(res))
-            plot(res, Path(f"{stem}.png"))
-            print(markdown(res), flush=True)
+        rerender(stem, markdown, plot)
         return 0
     h = args.mesh_size
     res: dict[str, Any] = {"benchmark": "law_two_spheres", "env": env, **machine_info(), "h": h,

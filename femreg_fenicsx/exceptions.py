@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-__all__ = ["FemregError", "LockingWarning", "NewtonError", "SceneError", "LoadError",
-           "SolverError", "TargetError"]
+__all__ = ["FemregError", "ImageError", "LockingWarning", "NewtonError", "SceneError", "LoadError",
+           "SegmentationError", "SolverError", "TargetError"]
 
 
 class FemregError(Exception):
@@ -28,6 +28,15 @@ class NewtonError(SolverError):
 
 class TargetError(FemregError, ValueError):
     """A target surface is invalid (open, degenerate, or matching no moving surface)."""
+
+
+class ImageError(FemregError, ValueError):
+    """An image (file or array) is unusable: unreadable, wrong frame, spacing or units."""
+
+
+class SegmentationError(ImageError):
+    """A segmentation (label image or organ surfaces) is unusable: the message names the file
+    and the label (missing, empty, in pieces, overlapping, not watertight, off by 10x)."""
 
 
 class LockingWarning(UserWarning):

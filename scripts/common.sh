@@ -18,12 +18,17 @@ FEMREG_WHEEL_SYSLIBS=(libglu1-mesa libxcursor1 libxft2 libxinerama1 libgomp1)
 # ------------------------------------------------------------------------------------------
 # Pinned so that a new ruff release cannot turn CI red on unchanged code; bump deliberately.
 FEMREG_RUFF_SPEC="${FEMREG_RUFF_SPEC:-ruff==0.17.7}"
+# PyPI packages of the image pipeline (femreg_fenicsx.imaging, .compare): VTK's surface nets
+# (multi-label surfaces with shared interfaces), SimpleITK (NIfTI, resampling, Demons,
+# B-splines), scikit-image (marching cubes) and nibabel (NIfTI units). Without them the image
+# tests skip, saying which package is missing.
+FEMREG_IMAGING_PIP=(vtk SimpleITK scikit-image nibabel)
 # PyPI packages of the wheel stack (scripts/setup-wheel.sh).
-FEMREG_WHEEL_PIP=(dolfinx-solver-real gmsh scipy pytest matplotlib meshio libigl)
+FEMREG_WHEEL_PIP=(dolfinx-solver-real gmsh scipy pytest matplotlib meshio libigl "${FEMREG_IMAGING_PIP[@]}")
 # Optional PyPI packages for the Debian venvs (host and chroot), installed under the
 # Debian-pinned constraints (libigl: AABB-tree closest points; without it femreg_fenicsx uses
 # its exact scipy fallback). A failure to install one is logged, not fatal.
-FEMREG_VENV_OPTIONAL_PIP=(libigl)
+FEMREG_VENV_OPTIONAL_PIP=(libigl "${FEMREG_IMAGING_PIP[@]}")
 # The chroot's venv (inside the chroot): Debian's Python with system site packages + the above.
 FEMREG_CHROOT_VENV=/opt/femreg-venv
 

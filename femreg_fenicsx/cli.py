@@ -395,6 +395,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             "targets": {name: t.source for name, t in targets.items()}})
     _say(f"{res.reason} after {res.iterations} iterations: Φ = {res.phi:.4e}, RMS surface "
          f"distance {res.rms_error:.4e}")
+    _say(_surface_table(rf, res))
     for name, e in res.E.items():
         std = (res.lnE_std or {}).get(name)
         _say(f"  E[{name}] = {e:.6g}  (E/E_ref = {res.E_ratio[name]:.6g})"
@@ -419,6 +420,18 @@ def cmd_estimate(args: argparse.Namespace) -> int:
              "exit status 3")
         return 3
     return 0
+
+
+def _surface_table(rf: Any, res: Any) -> str:
+    """Per moving surface: RMS and max distance to its target before and after. Collective."""
+    before, after = rf.surface_errors(None), rf.surface_errors(res.x)
+    w = max(len(n) for n in before)
+    lines = [f"  {'surface':<{w}}  vertices  RMS before  max before  RMS after   max after"]
+    for n, b in before.items():
+        a = after[n]
+        lines.append(f"  {n:<{w}}  {b['vertices']:>8d}  {b['rms']:10.4g}  {b['max']:10.4g}  "
+                     f"{a['rms']:10.4g}  {a['max']:10.4g}")
+    return "\n".join(lines)
 
 
 def _finite_value(text: str, what: str) -> float:

@@ -39,6 +39,7 @@ from petsc4py import PETSc
 
 import dataclasses
 import logging
+import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -694,6 +695,26 @@ class ReducedFunctional:
     def rms(self, x: np.ndarray) -> float:
         """RMS surface distance at x. Collective."""
         return self.evaluate(x).rms
+
+    def surface_errors(self, x: np.ndarray | None = None) -> dict[str, dict[str, float]]:
+        """Per moving surface: vertex count, RMS and max distance of its vertices to its
+        target, at controls x, or before registration (the undeformed surfaces) when x is
+        None. Same units as the mesh. Collective; every rank gets the same answer."""
+        fp = self.fp
+        uarr = None if x is None else fp.vertex_values(self.evaluate(x).u).reshape(-1, 3)
+        out = {}
+        for name, nodes in fp.surfaces.items():
+            P = nodes.local_coords()
+            if uarr is not None:
+                P = P + uarr[nodes.blocks]
+            with collective(fp.comm, f"the misfit of {name!r}"):
+                d, _ = residuals(P, self.targets[name])
+            dist = np.linalg.norm(np.asarray(d).reshape(-1, 3), axis=1)
+            n = fp.comm.allreduce(len(dist), op=MPI.SUM)
+            s2 = fp.comm.allreduce(float(np.sum(dist ** 2)), op=MPI.SUM)
+            mx = fp.comm.allreduce(float(dist.max(initial=0.0)), op=MPI.MAX)
+            out[name] = {"vertices": int(n), "rms": math.sqrt(s2 / max(n, 1)), "max": mx}
+        return out
 
     def displacement(self, x: np.ndarray) -> PETSc.Vec:
         """The displacement at x (a copy). Collective."""

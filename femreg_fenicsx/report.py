@@ -216,6 +216,7 @@ def write_estimation(outdir: Path | str, res: Any, rf: Any, *, extra: Mapping[st
             "discretization_check": getattr(res, "discretization_check", None),
             "phi": res.phi, "rms_error": res.rms_error,
             "history": res.history, "timings": res.timings, "trials": res.trials,
+            "surfaces": {"before": rf.surface_errors(None), "after": rf.surface_errors(res.x)},
             "dofs": fp.dofs, "ranks": fp.comm.size, "dolfinx_version": compat.DOLFINX_VERSION,
             "treatment": fp.treatment, "control_layout": rf.layout(with_node_ids=False),
             "forces": {"node_ids": rf.force_node_ids, "values": res.x[rf.F_slice].reshape(-1, 3)},

@@ -154,3 +154,11 @@ def test_estimate_with_a_discretization_check(shared_tmp):
     assert check["element"] == "P2" and check["reason"] == "converged", check
     assert -0.06 < check["relative_change"]["inner"] < -0.01, check
     assert abs(data["E"]["inner"] / 150.0 - 1) < 1e-3
+    # per-surface distances before and after: the outer surface starts 0.75 off its target
+    # (the prescribed inward motion), and both end on theirs
+    before, after = data["surfaces"]["before"], data["surfaces"]["after"]
+    assert before["outer_surface"]["rms"] == pytest.approx(0.75, rel=0.01), before
+    assert before["outer_surface"]["max"] >= before["outer_surface"]["rms"]
+    for name in ("inner_surface", "outer_surface"):
+        assert after[name]["rms"] < 1e-3 * before[name]["rms"], (name, before, after)
+        assert after[name]["vertices"] == before[name]["vertices"] > 0

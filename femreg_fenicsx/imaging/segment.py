@@ -1,0 +1,1052 @@
+"""Segmentations → surfaces → a conforming tetrahedral scene (gmsh), targets and checks.
+
+Everything here is in **cm**, in the world frame (the images' physical LPS frame, which is the
+FEM mesh's frame). Label images are ``SimpleITK.Image`` (origin, spacing, any direction) or
+files read by :func:`femreg_fenicsx.imaging.io.read_image` (mm on disk → cm).
+
+The route from a label image (:func:`scene_from_labels`):
+
+1. :func:`label_surfaces`: VTK's ``vtkSurfaceNets3D`` on all labels at once gives one
+   multi-label triangle surface whose triangles carry the two labels they separate, so two
+   touching organs share the very same interface triangles; it is smoothed with VTK's
+   windowed-sinc filter (non-manifold smoothing on: the triple lines where three labels meet
+   are smoothed along themselves, nothing is torn apart). The windowed-sinc filter does not
+   shrink: the surface nets' own constrained Laplacian smoothing shrank a 1 cm voxel sphere
+   at 0.1 × 0.1 × 0.3 cm by 13 % in volume, the windowed-sinc one changes it by < 1 %.
+2. The triangles are split by label pair into patches; every patch becomes a gmsh discrete
+   surface, ``classifySurfaces`` (angle π: split only at the patch borders, which are
+   non-manifold lines, and where a patch is not parametrizable) + ``createGeometry``
+   reparametrize them, and gmsh remeshes them with a size field (``organ_size`` on every
+   surface but the body's, graded to ``far_size`` away from them).
+3. One volume per connected region of a non-hole label, bounded by its patches (the holes'
+   patches are the holes' boundaries), meshed by Delaunay (``Mesh.Algorithm3D = 1``:
+   deterministic); physical volumes per material, physical surfaces per boundary name.
+
+Boundary names follow the naming rule of the scene conventions, for a facet between labels
+A and B: if one side is a hole → the hole's name; elif one side is outside (value 0) →
+``"body"``; else the side that is not the reference label; if neither is, the label listed
+first. Roles: ``fixed`` and ``force`` as given, all others ``free``; every boundary is a
+moving surface except the fixed ones and ``"body"``.
+
+Also: :func:`targets_from_labels` (target surfaces of the other day: the boundary of
+``binary_fill_holes`` of each label, by marching cubes), :func:`distance_map_from_labels`
+(the paper's vector distance map), :func:`check_segmentations` and :func:`check_surfaces`
+(bad input refused before anything is written, naming the file and the label).
+
+This module never imports dolfinx (gmsh, VTK, SimpleITK, scikit-image and SciPy only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import re
+import signal
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from femreg_fenicsx.exceptions import SceneError, SegmentationError, TargetError
+from femreg_fenicsx.misfit import DistanceMap, TargetSurface, self_intersections
+from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
+
+__all__ = ["DEFAULT_LABELS", "LabelSurfaces", "PHANTOM_ROLES", "check_segmentations", "check_surfaces",
+           "distance_map_from_labels", "label_surfaces", "read_labels", "scene_from_labels",
+           "scene_from_surfaces", "targets_from_labels"]
+
+log = logging.getLogger(__name__)
+
+#: The phantom's label map (value per name), the default of the examples.
+DEFAULT_LABELS: dict[str, int] = {"tissue": 1, "prostate": 2, "bladder": 3, "rectum": 4,
+                                  "bone": 5, "bladder_cavity": 6, "rectum_cavity": 7}
+#: The phantom's roles: the defaults of :func:`scene_from_labels`.
+PHANTOM_ROLES: dict[str, tuple[str, ...]] = {
+    "estimate": ("prostate",), "holes": ("bone", "bladder_cavity", "rectum_cavity"),
+    "fixed": ("bone",), "force": ("bladder_cavity", "rectum_cavity")}
+#: The boundary name of facets between the domain and the outside (label value 0).
+BODY = "body"
+#: Plausible largest extent (cm) of one label region; outside it the units are off (a mm
+#: image read as cm makes a 4 cm prostate 40 "cm" wide).
+EXTENT_RANGE = (0.2, 100.0)
+
+
+# --- label images -----------------------------------------------------------------------------
+
+def read_labels(source: Any, what: str = "label image") -> tuple[Any, str]:
+    """(image, name for messages) of a label image given as a path (read in cm by
+    :func:`femreg_fenicsx.imaging.io.read_image`) or a ``SimpleITK.Image`` (already in cm).
+
+    Raises:
+        SegmentationError: the file is missing/unreadable or the voxels are not integers.
+    """
+    import SimpleITK as sitk  # noqa: PLC0415
+
+    if isinstance(source, sitk.Image):
+        img, where = source, f"{what} (in memory)"
+    else:
+        from femreg_fenicsx.exceptions import ImageError  # noqa: PLC0415
+        from femreg_fenicsx.imaging.io import read_image  # noqa: PLC0415
+
+        where = str(source)
+        try:
+            img = read_image(source)
+        except ImageError as err:
+            raise SegmentationError(f"{what} {err}") from None
+    if img.GetDimension() != 3 or img.GetNumberOfComponentsPerPixel() != 1:
+        raise SegmentationError(f"{where}: a label image must be a 3D scalar image, got "
+                                f"{img.GetDimension()}D with {img.GetNumberOfComponentsPerPixel()}"
+                                " components")
+    return img, where
+
+
+def _label_array(img: Any, where: str) -> np.ndarray:
+    """The label values indexed (i, j, k), as int32; non-integer voxels are refused."""
+    import SimpleITK as sitk  # noqa: PLC0415
+
+    a = sitk.GetArrayFromImage(img).transpose(2, 1, 0)
+    if not np.issubdtype(a.dtype, np.integer):
+        if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
+            raise SegmentationError(f"{where}: voxel values are not integers (a label image "
+                                    "holds one integer label per voxel; is this an intensity "
+                                    "image?)")
+    return np.ascontiguousarray(a.astype(np.int32))
+
+
+def _frame(img: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(origin (3,), spacing (3,), direction (3, 3)) in cm: x = origin + D @ (spacing * ijk)."""
+    return (np.asarray(img.GetOrigin(), float), np.asarray(img.GetSpacing(), float),
+            np.asarray(img.GetDirection(), float).reshape(3, 3))
+
+
+def _check_label_map(labels: Mapping[str, int]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for name, value in labels.items():
+        if not isinstance(name, str) or not name.strip():
+            raise SceneError(f"label map: name {name!r} must be a non-empty string")
+        if name == BODY:
+            raise SceneError(f"label map: {BODY!r} is reserved for the outer boundary (facets "
+                             "against label 0); rename that label")
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value <= 0:
+            raise SceneError(f"label map: {name} = {value!r}, expected a positive integer "
+                             "(0 is outside the body)")
+        out[name] = int(value)
+    if len(set(out.values())) != len(out):
+        raise SceneError(f"label map: two names share a value: {out}")
+    if not out:
+        raise SceneError("label map: no labels given")
+    return out
+
+
+# --- labels → surfaces ------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class LabelSurfaces:
+    """A multi-label triangle surface in world coordinates (cm).
+
+    Attributes:
+        vertices: (n, 3) coordinates.
+        triangles: (m, 3) vertex indices.
+        pairs: (m, 2) the label values on the two sides of each triangle, sorted (0 =
+            outside). Touching labels share their interface triangles.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    pairs: np.ndarray
+
+
+def _vtk_image(a: np.ndarray, spacing: np.ndarray) -> Any:
+    """A vtkImageData of the (i, j, k) array with ``spacing``, origin 0 and no direction."""
+    from vtkmodules.util.numpy_support import numpy_to_vtk  # noqa: PLC0415
+    from vtkmodules.vtkCommonDataModel import vtkImageData  # noqa: PLC0415
+
+    img = vtkImageData()
+    img.SetDimensions(*a.shape)
+    img.SetSpacing(*spacing)
+    # VTK's point order is x fastest: the (k, j, i) C order of the array
+    img.GetPointData().SetScalars(numpy_to_vtk(np.ascontiguousarray(a.transpose(2, 1, 0))
+                                               .ravel(), deep=True))
+    return img
+
+
+def _polydata_arrays(pd: Any) -> tuple[np.ndarray, np.ndarray]:
+    from vtkmodules.util.numpy_support import vtk_to_numpy  # noqa: PLC0415
+
+    if pd.GetNumberOfPoints() == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64)
+    V = vtk_to_numpy(pd.GetPoints().GetData()).astype(float)
+    polys = pd.GetPolys()
+    F = vtk_to_numpy(polys.GetConnectivityArray()).astype(np.int64)
+    off = vtk_to_numpy(polys.GetOffsetsArray())
+    if len(off) > 1 and np.any(np.diff(off) != 3):
+        raise SegmentationError("surface extraction produced non-triangle polygons")
+    return V, F.reshape(-1, 3)
+
+
+def _polydata(V: np.ndarray, F: np.ndarray) -> Any:
+    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray  # noqa: PLC0415
+    from vtkmodules.vtkCommonCore import vtkPoints  # noqa: PLC0415
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData  # noqa: PLC0415
+
+    pts = vtkPoints()
+    pts.SetData(numpy_to_vtk(np.ascontiguousarray(V, dtype=float), deep=True))
+    cells = vtkCellArray()
+    off = np.arange(0, 3 * len(F) + 1, 3, dtype=np.int64)
+    cells.SetData(numpy_to_vtkIdTypeArray(off, deep=True),
+                  numpy_to_vtkIdTypeArray(np.ascontiguousarray(F, dtype=np.int64).ravel(),
+                                          deep=True))
+    pd = vtkPolyData()
+    pd.SetPoints(pts)
+    pd.SetPolys(cells)
+    return pd
+
+
+def _windowed_sinc(pd: Any, iterations: int, passband: float, *,
+                   nonmanifold: bool = True) -> Any:
+    """VTK's windowed-sinc (non-shrinking) smoothing; the connectivity is kept."""
+    from vtkmodules.vtkFiltersCore import vtkWindowedSincPolyDataFilter  # noqa: PLC0415
+
+    w = vtkWindowedSincPolyDataFilter()
+    w.SetInputData(pd)
+    w.SetNumberOfIterations(int(iterations))
+    w.SetPassBand(float(passband))
+    w.NormalizeCoordinatesOn()
+    w.BoundarySmoothingOn()
+    w.FeatureEdgeSmoothingOff()
+    w.SetNonManifoldSmoothing(nonmanifold)
+    w.Update()
+    return w.GetOutput()
+
+
+def label_surfaces(image: Any, values: Sequence[int], *, smoothing_iterations: int = 20,
+                   passband: float = 0.01) -> LabelSurfaces:
+    """The boundaries of the given labels as one shared triangle surface (world frame, cm).
+
+    ``vtkSurfaceNets3D`` on the label image padded with one voxel of 0 (labels that reach the
+    image border are closed there: a cut face of the body), without its own smoothing, then
+    VTK's windowed-sinc smoothing of the whole multi-label surface, then the image's affine
+    (direction and origin) applied. Voxels of other values count as outside.
+
+    Args:
+        image: A label ``SimpleITK.Image`` (cm).
+        values: Label values to extract (positive).
+        smoothing_iterations, passband: Of ``vtkWindowedSincPolyDataFilter`` (0 iterations:
+            the unsmoothed surface nets, a voxel staircase).
+    """
+    from vtkmodules.util.numpy_support import vtk_to_numpy  # noqa: PLC0415
+    from vtkmodules.vtkFiltersCore import vtkSurfaceNets3D  # noqa: PLC0415
+
+    origin, spacing, D = _frame(image)
+    a = np.pad(_label_array(image, "label image"), 1)
+    sn = vtkSurfaceNets3D()
+    sn.SetInputData(_vtk_image(a, spacing))
+    for i, v in enumerate(values):
+        sn.SetValue(i, int(v))
+    sn.SetBackgroundLabel(0)
+    sn.SetSmoothing(False)
+    sn.SetOutputMeshTypeToTriangles()
+    sn.Update()
+    out = sn.GetOutput()
+    pairs = vtk_to_numpy(out.GetCellData().GetArray("BoundaryLabels")).astype(np.int64)
+    if smoothing_iterations > 0:
+        out = _windowed_sinc(out, smoothing_iterations, passband)
+    V, F = _polydata_arrays(out)
+    V = (V - spacing) @ D.T + origin  # undo the padding, then the image's direction and origin
+    return LabelSurfaces(vertices=V, triangles=F, pairs=np.sort(pairs.reshape(-1, 2), axis=1))
+
+
+# --- naming -----------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class _Labels:
+    """What the mesher needs to know about the labels."""
+
+    names: dict[int, str]          # value → name (value 0 = outside)
+    order: dict[int, int]          # value → position in the user's list
+    holes: frozenset[int]
+    reference: int                 # the reference label's value
+
+    def is_void(self, v: int) -> bool:
+        return v == 0 or v in self.holes
+
+    def boundary_name(self, a: int, b: int) -> str:
+        """The conventions' naming rule for a facet between labels ``a`` and ``b``."""
+        for v in (a, b):
+            if v in self.holes:
+                return self.names[v]
+        if a == 0 or b == 0:
+            return BODY
+        if a == self.reference:
+            return self.names[b]
+        if b == self.reference:
+            return self.names[a]
+        return self.names[min((a, b), key=lambda v: self.order[v])]
+
+
+# --- gmsh -------------------------------------------------------------------------------------
+
+class _Gmsh:
+    """gmsh initialized for one build (Python's Ctrl-C handler kept), finalized after unless
+    someone else had initialized it."""
+
+    def __enter__(self) -> Any:
+        import gmsh  # noqa: PLC0415
+
+        try:
+            self.mine = not gmsh.isInitialized()
+        except AttributeError:  # gmsh 4.8 has no isInitialized
+            self.mine = True
+        if self.mine:
+            handler = signal.getsignal(signal.SIGINT)
+            gmsh.initialize()
+            if handler is not None:
+                signal.signal(signal.SIGINT, handler)
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add(f"femreg_segment_{time.monotonic_ns()}")
+        gmsh.logger.start()
+        return gmsh
+
+    def __exit__(self, *exc: object) -> None:
+        import gmsh  # noqa: PLC0415
+
+        gmsh.logger.stop()
+        if self.mine:
+            gmsh.finalize()
+        else:
+            gmsh.model.remove()
+
+
+def _set_field_list(gmsh: Any, field: int, names: Sequence[str], values: Sequence[int]) -> None:
+    """``setNumbers`` under the option's name of this gmsh (renamed across versions)."""
+    for name in names:
+        try:
+            gmsh.model.mesh.field.setNumbers(field, name, list(values))
+            return
+        except Exception:  # noqa: BLE001 - gmsh raises a bare Exception for unknown options
+            continue
+    raise SegmentationError(f"gmsh {gmsh.__version__}: none of the field options {names}")
+
+
+def _union_find_groups(items: Sequence[int], links: Mapping[int, Sequence[int]]) -> list[list[int]]:
+    """Connected groups of ``items``; ``links`` maps a key to items that share it."""
+    parent = {s: s for s in items}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for members in links.values():
+        for x in members[1:]:
+            parent[find(x)] = find(members[0])
+    groups: dict[int, list[int]] = {}
+    for s in items:
+        groups.setdefault(find(s), []).append(s)
+    return list(groups.values())
+
+
+def _gmsh_failure(gmsh: Any, err: Exception, surface_pairs: Mapping[int, tuple[int, int]],
+                  labels: _Labels, surf: LabelSurfaces, where: str) -> SegmentationError:
+    """A SegmentationError naming the labels whose surfaces gmsh could not mesh: those of
+    the surfaces (``#tag``) and points (``point (x, y, z)``) its messages mention, else all."""
+    msgs = "\n".join(gmsh.logger.get()[-40:]) + "\n" + str(err)
+    involved: set[int] = set()
+    for tag in re.findall(r"#(\d+)", msgs):
+        involved.update(surface_pairs.get(int(tag), ()))
+    pts = re.findall(r"point\s*\(?\s*([-\d.eE+]+)[ ,]+([-\d.eE+]+)[ ,]+([-\d.eE+]+)", msgs)
+    if pts and len(surf.triangles):
+        from scipy.spatial import cKDTree  # noqa: PLC0415
+
+        cen = surf.vertices[surf.triangles].mean(axis=1)
+        _, idx = cKDTree(cen).query(np.array(pts, dtype=float), k=min(8, len(cen)))
+        involved.update(np.unique(surf.pairs[np.atleast_2d(idx).ravel()]).tolist())
+    names = sorted({labels.names[v] for v in involved if v != 0} or
+                   {labels.names[v] for v in np.unique(surf.pairs) if v != 0})
+    last = [m for m in msgs.splitlines() if "rror" in m][-3:] or [str(err)]
+    return SegmentationError(
+        f"{where}: gmsh could not mesh the surfaces of the labels {names} (surfaces that "
+        f"intersect or touch where they should not, or a pinched label): "
+        f"{' | '.join(s.strip() for s in last)}")
+
+
+def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
+          subdomain_names: Mapping[int, str], tags: Mapping[str, int], *, organ_size: float, far_size: float,
+          grading: float | None, msh_path: Path, where: str) -> dict[str, Any]:
+    """Conforming tetrahedra of the label regions bounded by ``surf`` (current gmsh model),
+    written to ``msh_path``.
+
+    Args:
+        materials: non-hole label value → cell tag of its subdomain.
+        subdomain_names: cell tag → subdomain name.
+        tags: boundary name → facet tag.
+
+    Returns:
+        Statistics (cells, nodes, facets per boundary, time).
+    """
+    t0 = time.perf_counter()
+    keep = ~(np.vectorize(labels.is_void)(surf.pairs[:, 0])
+             & np.vectorize(labels.is_void)(surf.pairs[:, 1]))
+    F, P = surf.triangles[keep], surf.pairs[keep]
+    used = np.unique(F)
+    renum = np.full(len(surf.vertices), -1, dtype=np.int64)
+    renum[used] = np.arange(len(used))
+    V, F = surf.vertices[used], renum[F]
+    upairs, pid = np.unique(P, axis=0, return_inverse=True)
+    pid = pid.ravel()
+    with _Gmsh() as gmsh:
+        mesh = gmsh.model.mesh
+        for k in range(len(upairs)):
+            gmsh.model.addDiscreteEntity(2, k + 1)
+        mesh.addNodes(2, 1, np.arange(1, len(V) + 1), V.ravel())
+        for k in range(len(upairs)):
+            mesh.addElementsByType(k + 1, 2, [], (F[pid == k] + 1).ravel())
+        try:
+            # angle π: split only where the patches meet (non-manifold lines) and where a
+            # patch is not parametrizable
+            mesh.classifySurfaces(math.pi, True, True, math.pi)
+            mesh.createGeometry()
+        except Exception as err:  # noqa: BLE001 - gmsh raises a bare Exception
+            raise _gmsh_failure(gmsh, err, {}, labels, surf, where) from None
+        key = {tuple(r): int(p) for r, p in zip(np.sort(F + 1, axis=1).tolist(), pid)}
+        patch: dict[int, int] = {}
+        for _, s in gmsh.model.getEntities(2):
+            _, _, nodes = mesh.getElements(2, s)
+            if not len(nodes) or not len(nodes[0]):
+                continue
+            T = np.sort(np.asarray(nodes[0], dtype=np.int64).reshape(-1, 3), axis=1)
+            got = {key.get(tuple(r), -1) for r in T[: min(len(T), 50)].tolist()}
+            if len(got) != 1 or -1 in got:
+                raise SegmentationError(f"{where}: gmsh's surface classification mixed the "
+                                        f"label pairs {[tuple(upairs[g]) for g in got if g >= 0]}")
+            patch[s] = got.pop()
+        spairs = {s: (int(upairs[p][0]), int(upairs[p][1])) for s, p in patch.items()}
+        organ = [s for s, (a, b) in spairs.items() if labels.boundary_name(a, b) != BODY]
+        fld = mesh.field
+        if organ:
+            dist = fld.add("Distance")
+            _set_field_list(gmsh, dist, ("SurfacesList", "FacesList"), organ)
+            thr = fld.add("Threshold")
+            fld.setNumber(thr, "InField", dist)
+            fld.setNumber(thr, "SizeMin", organ_size)
+            fld.setNumber(thr, "SizeMax", far_size)
+            fld.setNumber(thr, "DistMin", 0.5 * organ_size)
+            fld.setNumber(thr, "DistMax", 4.0 * far_size if grading is None else grading)
+            fld.setAsBackgroundMesh(thr)
+        else:
+            gmsh.option.setNumber("Mesh.MeshSizeMax", far_size)
+        for opt, val in (("Mesh.MeshSizeFromPoints", 0), ("Mesh.MeshSizeFromCurvature", 0),
+                         ("Mesh.MeshSizeExtendFromBoundary", 0), ("Mesh.Algorithm3D", 1),
+                         ("Mesh.Optimize", 1), ("Mesh.MeshSizeMin", 0.25 * organ_size),
+                         ("Mesh.MeshSizeMax", far_size)):
+            gmsh.option.setNumber(opt, val)
+        try:
+            mesh.generate(2)
+        except Exception as err:  # noqa: BLE001
+            raise _gmsh_failure(gmsh, err, spairs, labels, surf, where) from None
+        # one volume per non-hole label, bounded by its patches, grouped into shells
+        # (connected through their curves; the widest one the outer shell)
+        volumes: dict[int, int] = {}
+        for value in materials:
+            surfs = [s for s, pr in spairs.items() if value in pr]
+            if not surfs:
+                raise SegmentationError(f"{where}: label {labels.names[value]!r} has no surface")
+            links: dict[int, list[int]] = {}
+            for s in surfs:
+                for _, c in gmsh.model.getBoundary([(2, s)], oriented=False):
+                    links.setdefault(abs(c), []).append(s)
+            shells = _union_find_groups(surfs, links)
+
+            def width(group: list[int]) -> float:
+                bb = np.array([gmsh.model.getBoundingBox(2, s) for s in group])
+                return float(np.linalg.norm(bb[:, 3:].max(axis=0) - bb[:, :3].min(axis=0)))
+
+            shells.sort(key=width, reverse=True)
+            loops = [gmsh.model.geo.addSurfaceLoop(g) for g in shells]
+            volumes[value] = gmsh.model.geo.addVolume(loops)
+        gmsh.model.geo.synchronize()
+        by_tag: dict[int, list[int]] = {}
+        for value, vol in volumes.items():
+            by_tag.setdefault(materials[value], []).append(vol)
+        for tag, vols in by_tag.items():
+            gmsh.model.addPhysicalGroup(3, vols, tag)
+            gmsh.model.setPhysicalName(3, tag, subdomain_names[tag])
+        by_name: dict[str, list[int]] = {}
+        for s, (a, b) in spairs.items():
+            by_name.setdefault(labels.boundary_name(a, b), []).append(s)
+        for name, surfs in by_name.items():
+            gmsh.model.addPhysicalGroup(2, surfs, tags[name])
+            gmsh.model.setPhysicalName(2, tags[name], name)
+        try:
+            mesh.generate(3)
+        except Exception as err:  # noqa: BLE001
+            raise _gmsh_failure(gmsh, err, spairs, labels, surf, where) from None
+        stats: dict[str, Any] = {"cells": {}, "facets": {}}
+        for value, vol in volumes.items():
+            _, etags, _ = mesh.getElements(3, vol)
+            n = int(sum(len(t) for t in etags))
+            if n == 0:
+                raise SegmentationError(f"{where}: gmsh made no tetrahedra in label "
+                                        f"{labels.names[value]!r}")
+            stats["cells"][labels.names[value]] = n
+        for name, surfs in by_name.items():
+            stats["facets"][name] = int(sum(len(t) for s in surfs
+                                            for t in mesh.getElements(2, s)[1]))
+        stats["nodes"] = int(len(mesh.getNodes()[0]))
+        msh_path.parent.mkdir(parents=True, exist_ok=True)
+        gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+        gmsh.option.setNumber("Mesh.SaveAll", 0)
+        gmsh.write(str(msh_path))
+    stats["seconds"] = time.perf_counter() - t0
+    return stats
+
+
+# --- scenes -----------------------------------------------------------------------------------
+
+def _build_scene(surf: LabelSurfaces, labels: dict[str, int], *, reference: str,
+                 estimate: Sequence[str], holes: Sequence[str], fixed: Sequence[str],
+                 force: Sequence[str], E: Mapping[str, float] | None, nu: float,
+                 organ_size: float, far_size: float, grading: float | None, out_dir: Path,
+                 name: str, where: str) -> tuple[Scene, Path]:
+    msh, toml = out_dir / f"{name}.msh", out_dir / f"{name}.toml"
+    info = _Labels(names={0: "outside", **{v: n for n, v in labels.items()}},
+                   order={v: i for i, v in enumerate(labels.values())},
+                   holes=frozenset(labels[h] for h in holes), reference=labels[reference])
+    # subdomains: the reference material (every non-hole label not estimated), one per estimate
+    materials = {v: labels[reference] for n, v in labels.items() if n not in holes}
+    for n in estimate:
+        materials[labels[n]] = labels[n]
+    E = dict(E or {})
+    unknown = set(E) - {reference, *estimate}
+    if unknown:
+        raise SceneError(f"E: {sorted(unknown)} are not subdomains; the subdomains are "
+                         f"{[reference, *estimate]}")
+    E_ref = float(E.get(reference, 10.0))
+    subs = [Subdomain(tag=labels[reference], name=reference, E=E_ref, nu=nu, reference=True)]
+    subs += [Subdomain(tag=labels[n], name=n, E=float(E.get(n, E_ref)), nu=nu) for n in estimate]
+    # boundaries: every name the rule gives to a facet between a volume and anything else
+    present = {tuple(p) for p in np.unique(surf.pairs, axis=0).tolist()}
+    names = {info.boundary_name(a, b) for a, b in present
+             if not (info.is_void(a) and info.is_void(b))}
+    for role, given in (("fixed", fixed), ("force", force)):
+        missing = sorted(set(given) - names)
+        if missing:
+            raise SceneError(f"{where}: {role} boundaries {missing} are not boundaries of the "
+                             f"mesh; its boundaries are {sorted(names)}")
+    both = sorted(set(fixed) & set(force))
+    if both:
+        raise SceneError(f"boundaries {both} cannot be both fixed and force")
+    body_tag = max(labels.values()) + 1
+    tags = {n: (body_tag if n == BODY else labels[n]) for n in names}
+    order = sorted(names, key=lambda n: tags[n])
+    bnds = [Boundary(tag=tags[n], name=n,
+                     role="fixed" if n in fixed else "force" if n in force else "free",
+                     moving=not (n in fixed or n == BODY)) for n in order]
+    scene = Scene(name=name, subdomains=tuple(subs), boundaries=tuple(bnds),
+                  mesh=MeshSpec(file=msh.name), base_dir=out_dir.resolve())
+    stats = _mesh(surf, info, materials, {sd.tag: sd.name for sd in subs}, tags, organ_size=organ_size, far_size=far_size,
+                  grading=grading, msh_path=msh, where=where)
+    scene.to_toml(toml)
+    log.info("%s: %d tetrahedra, %d nodes in %.1f s → %s", where, sum(stats["cells"].values()),
+             stats["nodes"], stats["seconds"], msh)
+    return scene, msh
+
+
+def _check_roles(labels: Mapping[str, int], reference: str, estimate: Sequence[str],
+                 holes: Sequence[str]) -> None:
+    for what, names in (("reference", [reference]), ("estimate", estimate), ("holes", holes)):
+        unknown = [n for n in names if n not in labels]
+        if unknown:
+            raise SceneError(f"{what}: {unknown} are not in the label map {sorted(labels)}")
+    if reference in holes or reference in estimate:
+        raise SceneError(f"reference {reference!r} cannot be a hole or estimated")
+    both = sorted(set(estimate) & set(holes))
+    if both:
+        raise SceneError(f"labels {both} cannot be both estimated and holes")
+
+
+def _check_out(out_dir: Path | str, name: str, overwrite: bool) -> Path:
+    out_dir = Path(out_dir)
+    if not overwrite:
+        there = [str(p) for p in (out_dir / f"{name}.toml", out_dir / f"{name}.msh")
+                 if p.exists()]
+        if there:
+            raise SceneError(f"{there} exist: not overwritten (pass overwrite=True, or "
+                             "--overwrite)")
+    return out_dir
+
+
+def _check_sizes(organ_size: float, far_size: float) -> None:
+    for key, v in (("organ_size", organ_size), ("far_size", far_size)):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+                or not v > 0:
+            raise SceneError(f"{key} = {v!r} must be a finite number > 0 (cm)")
+    if far_size < organ_size:
+        raise SceneError(f"far_size = {far_size} must be >= organ_size = {organ_size}")
+
+
+def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None, *,
+                      reference: str = "tissue", estimate: Sequence[str] | None = None,
+                      holes: Sequence[str] | None = None, fixed: Sequence[str] | None = None,
+                      force: Sequence[str] | None = None,
+                      E: Mapping[str, float] | None = None, nu: float = 0.4,
+                      organ_size: float = 0.25, far_size: float = 1.5,
+                      grading: float | None = None, out_dir: Path | str = ".",
+                      name: str = "scene", overwrite: bool = False,
+                      smoothing_iterations: int = 20) -> tuple[Scene, Path]:
+    """A conforming tetrahedral scene from a planning-day label image: writes
+    ``out_dir/<name>.msh`` and ``out_dir/<name>.toml`` (mesh path relative), an editable scene.
+
+    The label image is checked first (:func:`check_segmentations`: every label present and
+    in one piece, no unknown values, plausible extents in cm); nothing is written when it or
+    an argument is refused, or when the files exist and ``overwrite`` is False. Defaults are
+    the phantom's (:data:`DEFAULT_LABELS`, :data:`PHANTOM_ROLES`).
+
+    Args:
+        label_image: Path (NIfTI/NRRD/MetaImage, mm on disk) or ``SimpleITK.Image`` (cm).
+        labels: Name → label value (default :data:`DEFAULT_LABELS`), in the order the naming
+            rule uses ("the label listed first").
+        reference: The label whose material is the reference (E held fixed); every non-hole
+            label not in ``estimate`` is meshed with the reference material.
+        estimate: Labels with their own subdomain (E estimated).
+        holes: Labels that are cavities or bone: no elements, their surface a boundary.
+        fixed: Boundary names with zero displacement (not moving surfaces).
+        force: Boundary names where unknown forces act.
+            (``estimate``, ``holes``, ``fixed``, ``force`` not given: the phantom's
+            :data:`PHANTOM_ROLES`, restricted to the labels of the map.)
+        E: Young's modulus per subdomain name (default 10 for the reference, the reference's
+            value as the initial guess of the estimated ones). nu: Poisson ratio of all.
+        organ_size: Target edge length (cm) on every surface except the body's.
+        far_size: Edge length (cm) far from the organs (the body skin, the bulk of tissue).
+        grading: Distance (cm) from the organ surfaces over which the size grows from
+            ``organ_size`` to ``far_size`` (default 4 × far_size).
+        out_dir, name: Where the files go.
+        overwrite: Replace existing files.
+        smoothing_iterations: Windowed-sinc iterations on the label surfaces.
+
+    Returns:
+        (scene, path of the ``.msh``).
+
+    Raises:
+        SegmentationError: the label image is unusable (names the file and label), or gmsh
+            cannot mesh its surfaces (names the labels involved).
+        SceneError: inconsistent arguments, or existing files without ``overwrite``.
+    """
+    labels = _check_label_map(DEFAULT_LABELS if labels is None else labels)
+    # the phantom's roles (PHANTOM_ROLES) for the arguments not given, limited to the labels
+    # of the map
+    estimate, holes, fixed, force = (
+        [n for n in PHANTOM_ROLES[key] if n in labels] if given is None else list(given)
+        for key, given in (("estimate", estimate), ("holes", holes), ("fixed", fixed),
+                           ("force", force)))
+    _check_roles(labels, reference, estimate, holes)
+    _check_sizes(organ_size, far_size)
+    out_dir = _check_out(out_dir, name, overwrite)
+    img, where = read_labels(label_image)
+    check_segmentations(img, None, labels, moving_name=where)
+    surf = label_surfaces(img, sorted(labels.values()), smoothing_iterations=smoothing_iterations)
+    return _build_scene(surf, labels, reference=reference, estimate=list(estimate),
+                        holes=list(holes), fixed=list(fixed), force=list(force), E=E, nu=nu,
+                        organ_size=organ_size, far_size=far_size, grading=grading,
+                        out_dir=out_dir, name=name, where=where)
+
+
+# --- closed surfaces, one per organ -----------------------------------------------------------
+
+def _read_surface(path: Path | str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(V, F) of a triangle surface file, duplicate vertices merged (STL)."""
+    path = Path(path)
+    try:
+        t = TargetSurface.from_file(path, name)
+    except TargetError as err:
+        raise SegmentationError(f"{path}: surface {name!r}: {err}") from None
+    return np.array(t.vertices), np.array(t.triangles)
+
+
+def _edge_counts(F: np.ndarray) -> tuple[int, int]:
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, c = np.unique(E, axis=0, return_counts=True)
+    return int(np.sum(c == 1)), int(np.sum(c > 2))
+
+
+def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6)
+
+
+def check_surfaces(surfaces: Mapping[str, Path | str | tuple[np.ndarray, np.ndarray]], *,
+                   extent_range: tuple[float, float] = EXTENT_RANGE
+                   ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Read and check organ surfaces (one closed surface per organ); returns name → (V, F).
+
+    Refused, naming the file and the organ: unreadable, not watertight (an edge not in
+    exactly two triangles), self-intersecting (:func:`femreg_fenicsx.misfit.self_intersections`),
+    two organs whose surfaces cross (overlap), an extent outside ``extent_range`` cm (units
+    off by 10×).
+    """
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    src: dict[str, str] = {}
+    for name, s in surfaces.items():
+        if isinstance(s, tuple):
+            V, F = (np.asarray(s[0], float), np.asarray(s[1], np.int64))
+            src[name] = f"surface {name!r} (in memory)"
+        else:
+            V, F = _read_surface(s, name)
+            src[name] = str(s)
+        n_open, n_multi = _edge_counts(F)
+        if n_open or n_multi:
+            raise SegmentationError(f"{src[name]}: surface {name!r} is not watertight: "
+                                    f"{n_open} open edge(s), {n_multi} edge(s) in more than two "
+                                    "triangles (expected a closed surface)")
+        hits = self_intersections(V, F, limit=3)
+        if hits:
+            raise SegmentationError(f"{src[name]}: surface {name!r} intersects itself "
+                                    f"(triangles {hits} cross)")
+        ext = float(np.ptp(V, axis=0).max())
+        if not extent_range[0] <= ext <= extent_range[1]:
+            raise SegmentationError(
+                f"{src[name]}: surface {name!r} is {ext:.4g} cm across, outside the plausible "
+                f"{extent_range[0]:g}–{extent_range[1]:g} cm: units off by 10x (mm read as "
+                "cm?)")
+        out[name] = (V, F)
+    names = list(out)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            Va, Fa = out[a]
+            Vb, Fb = out[b]
+            lo = np.maximum(Va.min(axis=0), Vb.min(axis=0))
+            hi = np.minimum(Va.max(axis=0), Vb.max(axis=0))
+            if np.any(lo > hi):
+                continue
+            V = np.concatenate([Va, Vb])
+            F = np.concatenate([Fa, Fb + len(Va)])
+            hits = [(s, t) for s, t in self_intersections(V, F, limit=50)
+                    if (s < len(Fa)) != (t < len(Fa))]
+            if hits:
+                raise SegmentationError(f"{src[a]} and {src[b]}: surfaces {a!r} and {b!r} "
+                                        "intersect (organs overlap)")
+    return out
+
+
+def _inside(V: np.ndarray, F: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Whether points P lie inside the closed surface (V, F) (VTK's enclosed-points test)."""
+    from vtkmodules.util.numpy_support import numpy_to_vtk  # noqa: PLC0415
+    from vtkmodules.vtkCommonCore import vtkPoints  # noqa: PLC0415
+    from vtkmodules.vtkCommonDataModel import vtkPolyData  # noqa: PLC0415
+    from vtkmodules.vtkFiltersModeling import vtkSelectEnclosedPoints  # noqa: PLC0415
+
+    pts = vtkPoints()
+    pts.SetData(numpy_to_vtk(np.ascontiguousarray(P, dtype=float), deep=True))
+    q = vtkPolyData()
+    q.SetPoints(pts)
+    sel = vtkSelectEnclosedPoints()
+    sel.SetInputData(q)
+    sel.SetSurfaceData(_polydata(V, F))
+    sel.Update()
+    return np.array([sel.IsInside(i) for i in range(len(P))], dtype=bool)
+
+
+def scene_from_surfaces(surface_files: Mapping[str, Path | str | tuple[np.ndarray, np.ndarray]],
+                        *, reference: str, estimate: Sequence[str] = (),
+                        holes: Sequence[str] = (), fixed: Sequence[str] = (),
+                        force: Sequence[str] = (), E: Mapping[str, float] | None = None,
+                        nu: float = 0.4, organ_size: float = 0.25, far_size: float = 1.5,
+                        grading: float | None = None, out_dir: Path | str = ".",
+                        name: str = "scene", overwrite: bool = False) -> tuple[Scene, Path]:
+    """A conforming scene from closed organ surfaces (STL/PLY/OBJ/VTK, one per organ, or
+    (V, F) arrays), cm, world frame; same outputs and roles as :func:`scene_from_labels`.
+
+    The surfaces must not touch or cross; they nest: each surface's region is what it
+    encloses minus the surfaces directly inside it, and the outermost surface (which must
+    enclose all others) is the body, its region the label ``reference`` (give the body
+    surface under the reference's name, e.g. ``"tissue"``). Its boundary is named ``body``;
+    every other surface is named by the naming rule (normally its own name). The surfaces
+    are remeshed to ``organ_size`` / ``far_size`` like label surfaces.
+    """
+    if reference not in surface_files:
+        raise SceneError(f"reference {reference!r}: give the body's outer surface under that "
+                         f"name; got surfaces {sorted(surface_files)}")
+    labels = {n: i + 1 for i, n in enumerate(surface_files)}
+    _check_roles(labels, reference, estimate, holes)
+    _check_sizes(organ_size, far_size)
+    out_dir = _check_out(out_dir, name, overwrite)
+    surfs = check_surfaces(surface_files)
+    names = list(surfs)
+    # nesting: parent = the smallest surface containing a vertex of the surface
+    vols = {n: abs(_signed_volume(*surfs[n])) for n in names}
+    parent: dict[str, str | None] = {}
+    for n in names:
+        P = surfs[n][0][:1]
+        around = [m for m in names if m != n and vols[m] > vols[n] and _inside(*surfs[m], P)[0]]
+        parent[n] = min(around, key=vols.get) if around else None
+    roots = [n for n in names if parent[n] is None]
+    if roots != [reference]:
+        raise SegmentationError(f"surfaces: the outermost surface must be {reference!r} and "
+                                f"enclose all others; outermost are {roots}")
+    Vs, Fs, Ps = [], [], []
+    off = 0
+    for n in names:
+        V, F = surfs[n]
+        Vs.append(V)
+        Fs.append(F + off)
+        off += len(V)
+        outer = 0 if parent[n] is None else labels[parent[n]]
+        Ps.append(np.tile(sorted((labels[n], outer)), (len(F), 1)))
+    surf = LabelSurfaces(vertices=np.concatenate(Vs), triangles=np.concatenate(Fs),
+                         pairs=np.concatenate(Ps))
+    return _build_scene(surf, labels, reference=reference, estimate=list(estimate),
+                        holes=list(holes), fixed=list(fixed), force=list(force), E=E, nu=nu,
+                        organ_size=organ_size, far_size=far_size, grading=grading,
+                        out_dir=out_dir, name=name, where="surfaces")
+
+
+# --- targets from the other day's labels ------------------------------------------------------
+
+def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str) -> np.ndarray:
+    """fill_holes(mask of ``name``); ``"body"``: fill_holes(every non-zero label)."""
+    from scipy import ndimage  # noqa: PLC0415
+
+    if name == BODY:
+        mask = np.isin(a, list(labels.values()))
+    else:
+        if name not in labels:
+            raise SegmentationError(f"{where}: no label {name!r} in the label map {sorted(labels)}")
+        mask = a == labels[name]
+    if not mask.any():
+        raise SegmentationError(f"{where}: label {name!r} (value {labels.get(name, 'any')}) is "
+                                "empty")
+    return ndimage.binary_fill_holes(mask)
+
+
+def targets_from_labels(label_image: Any, labels: Mapping[str, int],
+                        names: Sequence[str], *, smoothing_iterations: int = 20,
+                        passband: float = 0.01, target_size: float | None = None
+                        ) -> dict[str, TargetSurface]:
+    """Target surfaces (cm, world frame) from the treatment day's label image.
+
+    The target of boundary ``L`` is the boundary of ``scipy.ndimage.binary_fill_holes`` of
+    the mask of ``L`` (``"bladder"``: the outer wall surface; ``"bladder_cavity"``: the
+    cavity; ``"body"``: the outside of all labels): scikit-image's marching cubes on the
+    padded mask at level 0.5 with the image's spacing, VTK's windowed-sinc smoothing, VTK's
+    quadric decimation when ``target_size`` (mean edge length, cm) is given, then the image's
+    affine; closed, oriented outward.
+
+    Args:
+        label_image: Path or ``SimpleITK.Image`` (cm).
+        labels: Name → value.
+        names: The boundaries wanted (label names, or ``"body"``).
+
+    Raises:
+        SegmentationError: a label is missing/empty, or its surface is not closed.
+    """
+    from skimage.measure import marching_cubes  # noqa: PLC0415
+
+    img, where = read_labels(label_image)
+    a = _label_array(img, where)
+    origin, spacing, D = _frame(img)
+    out: dict[str, TargetSurface] = {}
+    for name in names:
+        mask = np.pad(_filled_mask(a, labels, name, where), 1).astype(np.float32)
+        V, F, _, _ = marching_cubes(mask, level=0.5, spacing=tuple(spacing))
+        F = F.astype(np.int64)
+        pd = _windowed_sinc(_polydata(V, F), smoothing_iterations, passband, nonmanifold=False) \
+            if smoothing_iterations > 0 else _polydata(V, F)
+        if target_size is not None:
+            from vtkmodules.vtkFiltersCore import vtkQuadricDecimation  # noqa: PLC0415
+
+            Vs, Fs = _polydata_arrays(pd)
+            area = 0.5 * np.linalg.norm(np.cross(Vs[Fs[:, 1]] - Vs[Fs[:, 0]],
+                                                 Vs[Fs[:, 2]] - Vs[Fs[:, 0]]), axis=1).sum()
+            want = max(area / (0.433 * target_size**2), 100.0)
+            if want < len(Fs):
+                dec = vtkQuadricDecimation()
+                dec.SetInputData(pd)
+                dec.SetTargetReduction(1.0 - want / len(Fs))
+                dec.VolumePreservationOn()
+                dec.Update()
+                pd = dec.GetOutput()
+        V, F = _polydata_arrays(pd)
+        V = (V - spacing) @ D.T + origin
+        if _signed_volume(V, F) < 0:
+            F = F[:, ::-1]
+        try:
+            out[name] = TargetSurface(name=name, vertices=V, triangles=F,
+                                      source=f"{where}, label {name!r}")
+        except TargetError as err:
+            raise SegmentationError(f"{where}: the surface of label {name!r}: {err}") from None
+    return out
+
+
+def _axis_aligned(img: Any, where: str, resample: bool) -> Any:
+    """``img`` with the identity direction: flips and axis permutations are undone exactly
+    (SimpleITK's DICOMOrient to LPS); a rotation is resampled (nearest neighbour, same
+    spacing) only when ``resample``."""
+    import SimpleITK as sitk  # noqa: PLC0415
+
+    D = np.asarray(img.GetDirection(), float).reshape(3, 3)
+    if np.allclose(D, np.eye(3), atol=1e-6):
+        return img
+    out = sitk.DICOMOrient(img, "LPS")
+    if np.allclose(np.asarray(out.GetDirection()).reshape(3, 3), np.eye(3), atol=1e-6):
+        return out
+    if not resample:
+        raise SegmentationError(f"{where}: the image's direction is a rotation {D.round(4).tolist()}"
+                                ", not axis-aligned: a distance map needs an axis-aligned grid "
+                                "(pass resample=True to resample it, nearest neighbour)")
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float)
+    corners *= np.asarray(img.GetSize(), float) - 1
+    A = D * np.asarray(img.GetSpacing(), float)[None, :]
+    X = corners @ A.T + np.asarray(img.GetOrigin())
+    h = np.asarray(img.GetSpacing(), float)
+    lo, hi = X.min(axis=0) - h, X.max(axis=0) + h
+    size = [int(n) for n in np.ceil((hi - lo) / h) + 1]
+    return sitk.Resample(img, size, sitk.Transform(), sitk.sitkNearestNeighbor, lo.tolist(),
+                         h.tolist(), np.eye(3).ravel().tolist(), 0, img.GetPixelID())
+
+
+def distance_map_from_labels(label_image: Any, labels: Mapping[str, int], name: str, *,
+                             resample: bool = False) -> DistanceMap:
+    """The paper's vector distance map d(x) = x − C(x) to the boundary of
+    ``binary_fill_holes(mask of name)`` (as :func:`targets_from_labels`), on the image's
+    voxel-centre grid (cm, world frame).
+
+    SciPy's ``distance_transform_edt`` (``sampling`` = spacing, ``return_indices``) gives,
+    for each voxel, the nearest voxel centre across the boundary; the boundary is taken on
+    that voxel's face: the vector is shortened by the half-voxel exit distance along it
+    (sub-voxel correction), so d vanishes midway between inside and outside voxels.
+
+    The grid of :class:`~femreg_fenicsx.misfit.DistanceMap` is axis-aligned (origin and
+    positive spacing): flipped or permuted axes are reoriented exactly, a rotated image is
+    refused unless ``resample`` (nearest neighbour onto an axis-aligned grid).
+    """
+    from scipy import ndimage  # noqa: PLC0415
+
+    img, where = read_labels(label_image)
+    img = _axis_aligned(img, where, resample)
+    a = _label_array(img, where)
+    origin, h, _ = _frame(img)
+    mask = _filled_mask(a, labels, name, where)
+    n = np.array(a.shape)
+    ijk = np.indices(a.shape).transpose(1, 2, 3, 0).astype(float)
+    d = np.zeros(a.shape + (3,))
+    for side in (mask, ~mask):  # voxels of `side` → nearest voxel of the other side
+        if not (~side).any():
+            continue
+        _, idx = ndimage.distance_transform_edt(side, sampling=h, return_indices=True)
+        vec = (ijk - np.moveaxis(idx, 0, -1)) * h  # from the nearest voxel across to here
+        r = np.linalg.norm(vec, axis=-1)
+        u = vec / np.where(r > 0, r, 1.0)[..., None]
+        with np.errstate(divide="ignore"):
+            exit_ = np.min(np.where(np.abs(u) > 1e-12, 0.5 * h / np.abs(u), np.inf), axis=-1)
+        shorten = np.where(r > 0, np.maximum(r - exit_, 0.0) / np.where(r > 0, r, 1.0), 0.0)
+        d[side] = (vec * shorten[..., None])[side]
+    del n
+    return DistanceMap(origin=origin, spacing=h, values=d, name=name)
+
+
+# --- validation -------------------------------------------------------------------------------
+
+def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int], *,
+                        resample: bool = False, moving_name: str | None = None,
+                        fixed_name: str | None = None,
+                        extent_range: tuple[float, float] = EXTENT_RANGE,
+                        scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None
+                        ) -> None:
+    """Refuse unusable label images before anything is written; the message names the file
+    and the label.
+
+    Per image (the planning day ``moving`` and, if given, the treatment day ``fixed``): the
+    voxels are integers of the label map (or 0); every label is present (an organ missing from
+    one day), non-empty and one connected piece (26-connectivity); each label's largest
+    extent lies in ``extent_range`` cm, and the body (all labels) fits ``scene_bounds``
+    ((lo, hi) corners of the scene mesh, cm) within a factor 2 when given (units off by 10×).
+    Between the two days: the same spacing and orientation unless ``resample``, and each
+    label's extent within a factor 3.
+
+    Args:
+        moving, fixed: Paths or ``SimpleITK.Image`` (cm).
+        labels: Name → value.
+        resample: The caller resamples one day onto the other (spacing/orientation may
+            differ).
+        moving_name, fixed_name: Names for messages of in-memory images.
+    """
+    from scipy import ndimage  # noqa: PLC0415
+
+    labels = _check_label_map(labels)
+    days = [("moving", moving, moving_name)]
+    if fixed is not None:
+        days.append(("fixed", fixed, fixed_name))
+    extents: dict[str, dict[str, float]] = {}
+    frames = {}
+    values = np.array(sorted(labels.values()))
+    for day, src, nm in days:
+        img, where = read_labels(src, f"{day} label image")
+        where = nm or where
+        origin, spacing, D = _frame(img)
+        frames[day] = (where, spacing, D)
+        a = _label_array(img, where)
+        present, counts = np.unique(a, return_counts=True)
+        unknown = sorted(set(present.tolist()) - {0, *labels.values()})
+        if unknown:
+            raise SegmentationError(f"{where}: label values {unknown} are not in the label map "
+                                    f"{labels} (0 is outside)")
+        A = D * spacing[None, :]
+        ext: dict[str, float] = {}
+        for name, v in labels.items():
+            mask = a == v
+            if v not in present:
+                raise SegmentationError(f"{where}: label {name!r} (value {v}) is missing or "
+                                        f"empty ({day} day)")
+            _, n_pieces = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
+            if n_pieces != 1:
+                sizes = np.sort(ndimage.sum_labels(mask, ndimage.label(
+                    mask, structure=np.ones((3, 3, 3), dtype=bool))[0],
+                    range(1, n_pieces + 1)))[::-1]
+                raise SegmentationError(f"{where}: label {name!r} (value {v}) is in {n_pieces} "
+                                        f"pieces of {sizes[:5].astype(int).tolist()} voxels; "
+                                        "expected one connected piece (26-connectivity)")
+            idx = np.argwhere(mask)
+            lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                for z in (lo[2], hi[2])], float) - 0.5
+            X = corners @ A.T
+            e = float(np.ptp(X, axis=0).max())
+            if not extent_range[0] <= e <= extent_range[1]:
+                raise SegmentationError(
+                    f"{where}: label {name!r} is {e:.4g} cm across, outside the plausible "
+                    f"{extent_range[0]:g}–{extent_range[1]:g} cm: units off by 10x (an image "
+                    "in mm read as cm, or converted twice?)")
+            ext[name] = e
+        if scene_bounds is not None:
+            body = np.argwhere(np.isin(a, values))
+            corners = np.array([body.min(axis=0), body.max(axis=0) + 1], float) - 0.5
+            X = corners @ A.T + origin
+            e_img = np.ptp(X, axis=0).max()
+            e_scene = float(np.max(np.asarray(scene_bounds[1]) - np.asarray(scene_bounds[0])))
+            if not 0.5 <= e_img / e_scene <= 2.0:
+                raise SegmentationError(
+                    f"{where}: the labels span {e_img:.4g} cm but the scene mesh "
+                    f"{e_scene:.4g} cm (ratio {e_img / e_scene:.3g}): units off by 10x?")
+        extents[day] = ext
+    if fixed is None:
+        return
+    (wm, hm, Dm), (wf, hf, Df) = frames["moving"], frames["fixed"]
+    if not resample:
+        if not np.allclose(hm, hf, rtol=1e-3):
+            raise SegmentationError(f"{wf}: spacing {hf.tolist()} cm differs from the moving "
+                                    f"image {wm}'s {hm.tolist()} (pass resample=True to "
+                                    "resample one onto the other)")
+        if not np.allclose(Dm, Df, atol=1e-3):
+            raise SegmentationError(f"{wf}: direction {Df.round(4).tolist()} differs from the "
+                                    f"moving image {wm}'s {Dm.round(4).tolist()} (pass "
+                                    "resample=True, or state the transform)")
+    for name in labels:
+        r = extents["fixed"][name] / extents["moving"][name]
+        if not 1 / 3 <= r <= 3:
+            raise SegmentationError(
+                f"{wf}: label {name!r} is {extents['fixed'][name]:.4g} cm across, "
+                f"{r:.3g} times its extent in {wm} ({extents['moving'][name]:.4g} cm): units "
+                "off by 10x in one of them?")

@@ -29,7 +29,9 @@ from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
 
 __all__ = ["BUILDERS", "COOK_CORNERS", "MeshData", "build", "cached_msh", "check_gmsh_model",
            "check_tags", "cook_membrane_scene", "for_scene", "hollow_sphere_scene",
-           "layered_box_scene", "load", "two_spheres", "two_spheres_scene", "write_msh"]
+           "layered_box_scene", "load", "two_spheres", "two_spheres_scene", "write_msh",
+           "PELVIS", "PELVIS_CELL_TAGS", "PELVIS_FACET_TAGS", "PELVIS_NU", "PelvisGeometry",
+           "pelvis_phantom_scene"]
 
 log = logging.getLogger(__name__)
 
@@ -229,10 +231,232 @@ def _cook_membrane_model(thickness: float = 1.0, mesh_size: float = 2.0) -> None
     gmsh.model.mesh.generate(3)
 
 
+# --- the pelvis phantom (paper section 4.2) ----------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class PelvisGeometry:
+    """Dimensions (cm) of the pelvis phantom; axes +x patient left, +y posterior, +z superior.
+
+    Attributes:
+        body_semi_axes: Semi-axes (x, y) of the elliptic-cylinder body contour.
+        body_z: (bottom, top) of the body: the cylinder is cut to that height.
+        prostate_center, prostate_semi_axes: The prostate ellipsoid (before the bladder and
+            rectum are cut out of it: where they overlap it, the prostate gives way, so it
+            shares its surface with the bladder neck and the rectal wall).
+        bladder_center, bladder_semi_axes: Outer surface of the bladder wall.
+        rectum_center, rectum_semi_axes, rectum_tilt: Outer surface of the rectal wall, an
+            ellipsoid along z tilted by ``rectum_tilt`` degrees about x (its upper end
+            posterior, the sacral curve).
+        bone_center, bone_radii: The pelvic ring, a torus about the z axis (major, minor
+            radius) a few cm around the organs.
+    """
+
+    body_semi_axes: tuple[float, float] = (18.0, 12.0)
+    body_z: tuple[float, float] = (-8.0, 7.0)
+    prostate_center: tuple[float, float, float] = (0.0, 1.0, -3.0)
+    prostate_semi_axes: tuple[float, float, float] = (2.0, 1.5, 1.5)
+    bladder_center: tuple[float, float, float] = (0.0, -0.2, 1.2)
+    bladder_semi_axes: tuple[float, float, float] = (3.5, 2.8, 3.0)
+    rectum_center: tuple[float, float, float] = (0.0, 3.7, -3.0)
+    rectum_semi_axes: tuple[float, float, float] = (1.6, 1.4, 3.6)
+    rectum_tilt: float = 20.0
+    bone_center: tuple[float, float, float] = (0.0, 1.0, -1.5)
+    bone_radii: tuple[float, float] = (8.5, 1.5)
+
+
+PELVIS = PelvisGeometry()
+"""The pelvis phantom's geometry (the ``pelvis_phantom`` builder's)."""
+
+PELVIS_CELL_TAGS: dict[str, int] = {"tissue": 1, "prostate": 2, "bladder_wall": 3,
+                                    "rectum_wall": 4}
+"""Cell tags of the pelvis phantom: the walls get 3 and 4 only with ``separate_walls``
+(otherwise their cells are tissue, tag 1)."""
+
+PELVIS_FACET_TAGS: dict[str, int] = {"prostate": 2, "bladder": 3, "rectum": 4, "bone": 5,
+                                     "bladder_cavity": 6, "rectum_cavity": 7, "body": 8}
+"""Facet tags of the pelvis phantom: the label values of the phantom's label images (body:
+one more than the largest), as :mod:`femreg_fenicsx.imaging.segment` numbers them."""
+
+_PELVIS_HOLES = ("bone", "bladder_cavity", "rectum_cavity")
+_PELVIS_MATERIALS = ("tissue", "prostate", "bladder", "rectum")  # label order: "first listed"
+
+
+def _pelvis_facet_name(a: str, b: str | None) -> str:
+    """The naming rule (CONVENTIONS) for a facet between regions a and b (None: outside):
+    a hole's name; else ``body`` towards the outside; else the non-reference side's name
+    (tissue is the reference); else the first in label order."""
+    for side in (a, b):
+        if side in _PELVIS_HOLES:
+            return side
+    if b is None:
+        return "body"
+    if (a == "tissue") != (b == "tissue"):
+        return b if a == "tissue" else a
+    return min(a, b, key=_PELVIS_MATERIALS.index)
+
+
+def _occ_ellipsoid(center: tuple[float, float, float], semi: tuple[float, float, float],
+                   tilt: float = 0.0) -> int:
+    """An OCC ellipsoid (a dilated unit sphere), rotated by ``tilt`` degrees about the x axis
+    through its centre (positive: its +z end towards +y). Returns the volume tag."""
+    occ = gmsh.model.occ
+    vol = occ.addSphere(*center, 1.0)
+    occ.dilate([(3, vol)], *center, *semi)
+    if tilt:
+        occ.rotate([(3, vol)], *center, 1.0, 0.0, 0.0, -np.radians(tilt))
+    return vol
+
+
+def _pelvis_phantom_model(organ_size: float = 0.2, far_size: float = 2.5,
+                          wall_thickness: float = 0.4, grading: float = 8.0,
+                          bone_size: float = 1.0, separate_walls: bool = False) -> None:
+    """The pelvis phantom of the paper's clinical case (section 4.2), current gmsh model.
+
+    Geometry :data:`PELVIS` (cm; +x left, +y posterior, +z superior): an elliptic-cylinder
+    body (36 × 24 cm, 15 cm high) of tissue; the prostate (≈ 4 × 3 × 3 cm); above it the
+    bladder and behind it the rectum, hollow: a wall of ``wall_thickness`` around a cavity
+    (the cavity ellipsoid's semi-axes are the wall's minus the thickness); the pelvic bone, a
+    torus around them (≥ 2.3 cm away). The prostate touches the bladder neck and the rectal
+    wall with conforming interfaces (OCC fragment). Bone and cavities are holes in the mesh.
+
+    Volume tags (:data:`PELVIS_CELL_TAGS`): 1 ``"tissue"`` (with the bladder and rectal walls,
+    which are tissue-like material), 2 ``"prostate"``; with ``separate_walls`` the walls are
+    their own volumes 3 ``"bladder_wall"`` and 4 ``"rectum_wall"``. Facet tags
+    (:data:`PELVIS_FACET_TAGS`), named by the rule of :func:`_pelvis_facet_name`:
+    ``prostate`` (its whole surface, the patches shared with bladder and rectum included),
+    ``bladder`` (the bladder wall's outer surface but the prostate's patch), ``rectum``
+    (likewise), ``bone``, ``bladder_cavity``, ``rectum_cavity``, ``body`` (the outer
+    contour).
+
+    Mesh size (gmsh Distance/Threshold fields): ``organ_size`` within ``organ_size`` of every
+    organ surface, growing linearly to ``far_size`` at ``grading`` cm from them; on the bone
+    ``bone_size``. The defaults give ≈ 0.2 cm on the organs (≥ 2 cells through a 0.4 cm wall).
+    """
+    h = _check_size("pelvis_phantom", "organ_size", organ_size)
+    H = _check_size("pelvis_phantom", "far_size", far_size)
+    t = _check_size("pelvis_phantom", "wall_thickness", wall_thickness)
+    d = _check_size("pelvis_phantom", "grading", grading)
+    hb = _check_size("pelvis_phantom", "bone_size", bone_size)
+    if H < h:
+        raise SceneError(f"pelvis_phantom: far_size = {H} must be >= organ_size = {h}")
+    if not isinstance(separate_walls, bool):
+        raise SceneError(f"pelvis_phantom: separate_walls = {separate_walls!r}, expected "
+                         "true or false")
+    g = PELVIS
+    if not t < 0.5 * min(*g.bladder_semi_axes, *g.rectum_semi_axes):
+        raise SceneError(f"pelvis_phantom: wall_thickness = {t} cm leaves no cavity")
+    occ = gmsh.model.occ
+    z0, z1 = g.body_z
+    ext = occ.extrude([(2, occ.addDisk(0.0, 0.0, z0, *g.body_semi_axes))], 0.0, 0.0, z1 - z0)
+    body = next(tag for dim, tag in ext if dim == 3)
+    bone = occ.addTorus(*g.bone_center, *g.bone_radii)
+    bl_out = _occ_ellipsoid(g.bladder_center, g.bladder_semi_axes)
+    bl_cav = _occ_ellipsoid(g.bladder_center, tuple(s - t for s in g.bladder_semi_axes))
+    re_out = _occ_ellipsoid(g.rectum_center, g.rectum_semi_axes, g.rectum_tilt)
+    re_cav = _occ_ellipsoid(g.rectum_center, tuple(s - t for s in g.rectum_semi_axes),
+                            g.rectum_tilt)
+    pro = _occ_ellipsoid(g.prostate_center, g.prostate_semi_axes)
+    cut, _ = occ.cut([(3, pro)], [(3, bl_out), (3, re_out)], removeObject=True,
+                     removeTool=False)
+    tools = [(3, bone), (3, bl_out), (3, bl_cav), (3, re_out), (3, re_cav), *cut]
+    _, children = occ.fragment([(3, body)], tools)
+    occ.synchronize()
+    kids = [{tag for _, tag in c} for c in children]
+    regions: dict[int, str] = {}
+    for v in kids[0]:
+        regions[v] = "tissue"
+    for v in kids[1]:
+        regions[v] = "bone"
+    for v in kids[2]:
+        regions[v] = "bladder"
+    for v in kids[4]:
+        regions[v] = "rectum"
+    for v in kids[3]:
+        regions[v] = "bladder_cavity"
+    for v in kids[5]:
+        regions[v] = "rectum_cavity"
+    for c in kids[6:]:
+        for v in c:
+            regions[v] = "prostate"
+    organs = kids[2] | kids[4] | set().union(*kids[6:])
+    overlap = (kids[2] & kids[4]) | (kids[2] & kids[5]) | (kids[3] & kids[4]) \
+        | (set().union(*kids[6:]) & (kids[3] | kids[5])) | (kids[1] & organs)
+    if overlap:
+        raise SceneError(f"pelvis_phantom: organs overlap (volumes {sorted(overlap)}); "
+                         "check PELVIS and wall_thickness")
+    counts = {n: sum(1 for r in regions.values() if r == n) for n in set(regions.values())}
+    if any(counts.get(n, 0) != 1 for n in (*_PELVIS_MATERIALS, *_PELVIS_HOLES)):
+        raise SceneError(f"pelvis_phantom: expected one volume per region, got {counts}")
+    # facets named by the regions on their two sides (before the holes are removed)
+    facets: dict[str, list[int]] = {n: [] for n in PELVIS_FACET_TAGS}
+    for _, s in gmsh.model.getEntities(2):
+        up = [regions[int(v)] for v in gmsh.model.getAdjacencies(2, s)[0]]
+        if len(up) not in (1, 2):
+            raise SceneError(f"pelvis_phantom: surface {s} bounds {len(up)} volumes")
+        facets[_pelvis_facet_name(up[0], up[1] if len(up) == 2 else None)].append(s)
+    empty = [n for n, ss in facets.items() if not ss]
+    if empty:
+        raise SceneError(f"pelvis_phantom: no surface for boundaries {empty}")
+    occ.remove([(3, v) for v, r in regions.items() if r in _PELVIS_HOLES])
+    occ.synchronize()
+    vol = {r: v for v, r in regions.items() if r not in _PELVIS_HOLES}
+    groups = {"tissue": [vol["tissue"]], "prostate": [vol["prostate"]]}
+    if separate_walls:
+        groups.update(bladder_wall=[vol["bladder"]], rectum_wall=[vol["rectum"]])
+    else:
+        groups["tissue"] += [vol["bladder"], vol["rectum"]]
+    for name, vols in groups.items():
+        tag = PELVIS_CELL_TAGS[name]
+        gmsh.model.addPhysicalGroup(3, vols, tag)
+        gmsh.model.setPhysicalName(3, tag, name)
+    for name, surfs in facets.items():
+        tag = PELVIS_FACET_TAGS[name]
+        gmsh.model.addPhysicalGroup(2, surfs, tag)
+        gmsh.model.setPhysicalName(2, tag, name)
+    # graded size: fine on the organs, coarse far away
+    fld = gmsh.model.mesh.field
+    organ = [s for n, ss in facets.items() if n not in ("bone", "body") for s in ss]
+    fields = []
+    for surfs, size_min, dist_min in ((organ, h, h), (facets["bone"], hb, 0.0)):
+        dist = fld.add("Distance")
+        _set_field_numbers(dist, ("SurfacesList", "FacesList"), surfs)
+        thr = fld.add("Threshold")
+        fld.setNumber(thr, "InField", dist)
+        fld.setNumber(thr, "SizeMin", size_min)
+        fld.setNumber(thr, "SizeMax", H)
+        fld.setNumber(thr, "DistMin", dist_min)
+        fld.setNumber(thr, "DistMax", d)
+        fields.append(thr)
+    both = fld.add("Min")
+    fld.setNumbers(both, "FieldsList", fields)
+    fld.setAsBackgroundMesh(both)
+    for opt, val in (("Mesh.CharacteristicLengthFromPoints", 0),
+                     ("Mesh.CharacteristicLengthFromCurvature", 0),
+                     ("Mesh.CharacteristicLengthExtendFromBoundary", 0),
+                     ("Mesh.CharacteristicLengthMin", 0.5 * h),
+                     ("Mesh.CharacteristicLengthMax", H),
+                     ("Mesh.Algorithm3D", 1),  # Delaunay: deterministic
+                     ("Mesh.Optimize", 1)):
+        gmsh.option.setNumber(opt, val)
+    gmsh.model.mesh.generate(3)
+
+
+def _set_field_numbers(field: int, names: tuple[str, ...], values: list[int]) -> None:
+    """``setNumbers`` under the option's name of this gmsh (renamed across versions)."""
+    for name in names:
+        try:
+            gmsh.model.mesh.field.setNumbers(field, name, list(values))
+            return
+        except Exception:  # noqa: BLE001, S112  (gmsh raises a bare Exception)
+            continue
+    raise SceneError(f"gmsh {gmsh.__version__}: none of the field options {names}")
+
+
 BUILDERS: dict[str, Callable[..., None]] = {"two_spheres": _two_spheres_model,
                                             "layered_box": _layered_box_model,
                                             "hollow_sphere": _hollow_sphere_model,
-                                            "cook_membrane": _cook_membrane_model}
+                                            "cook_membrane": _cook_membrane_model,
+                                            "pelvis_phantom": _pelvis_phantom_model}
 
 
 def build(builder: str, comm: MPI.Comm, *, msh_file: Path | str | None = None,
@@ -626,6 +850,64 @@ def cook_membrane_scene(*, E: float = 1.0, nu: float = 1.0 / 3.0, thickness: flo
                     Boundary(tag=3, name="loaded", role="force"),
                     Boundary(tag=4, name="free", role="free")),
         mesh=spec, base_dir=base_dir)
+
+
+# --- the clinical case (paper section 4.2) -----------------------------------------------------
+
+#: Poisson ratio of the pelvis phantom. The paper's section 4.2 does not state the ν of its
+#: pelvis runs (its synthetic spheres use 0.40 and 0.35, Fig. 3); soft tissue is nearly
+#: incompressible, but above LOCKING_NU = 0.45 P1 tetrahedra lock (the forward problem
+#: warns), so the phantom takes 0.40, the paper's value for the stiff inclusion, everywhere.
+PELVIS_NU = 0.4
+
+
+def pelvis_phantom_scene(*, E_tissue: float = 10.0, E_prostate: float = 100.0,
+                         nu: float = PELVIS_NU, organ_size: float = 0.2,
+                         far_size: float = 2.5, wall_thickness: float = 0.4,
+                         separate_walls: bool = False, msh_file: str | None = None,
+                         base_dir: Path | str = ".") -> Scene:
+    """The pelvis phantom (paper section 4.2, the ``pelvis_phantom`` builder): tissue (with
+    the bladder and rectal walls) the reference, the prostate's E estimated (initial guess
+    ``E_prostate``, the paper's 100).
+
+    Boundaries (:data:`PELVIS_FACET_TAGS`): forces only on the cavities of the bladder and
+    the rectum (``bladder_cavity``, ``rectum_cavity``: the paper's "forces only on the
+    boundaries of the bladder and the rectum"); the pelvic ``bone`` fixed; the ``body``
+    contour free. Moving surfaces: ``prostate``, ``bladder``, ``bladder_cavity``,
+    ``rectum``, ``rectum_cavity`` (bone and body are not: fixed, and far from the organs).
+
+    The scene declares no non-reference subdomain with a fixed E (every non-reference
+    subdomain is estimated), so by default the walls are tissue. ``separate_walls`` gives them
+    their own subdomains ``bladder_wall`` (tag 3) and ``rectum_wall`` (tag 4), E = E_tissue
+    as initial guess — and then estimated too.
+
+    Args:
+        E_tissue, E_prostate, nu: Materials (ν: :data:`PELVIS_NU`).
+        organ_size, far_size, wall_thickness, separate_walls: ``pelvis_phantom`` builder
+            parameters (cm).
+        msh_file: A ``.msh`` file to use instead of the builder.
+        base_dir: Directory that a relative ``msh_file`` is resolved against.
+    """
+    if msh_file is None:
+        params: dict[str, Any] = {"organ_size": organ_size, "far_size": far_size,
+                                  "wall_thickness": wall_thickness}
+        if separate_walls:
+            params["separate_walls"] = True
+        spec = MeshSpec(builder="pelvis_phantom", params=params)
+    else:
+        spec = MeshSpec(file=msh_file)
+    subs = [Subdomain(tag=PELVIS_CELL_TAGS["tissue"], name="tissue", E=E_tissue, nu=nu,
+                      reference=True),
+            Subdomain(tag=PELVIS_CELL_TAGS["prostate"], name="prostate", E=E_prostate, nu=nu)]
+    if separate_walls:
+        subs += [Subdomain(tag=PELVIS_CELL_TAGS[n], name=n, E=E_tissue, nu=nu)
+                 for n in ("bladder_wall", "rectum_wall")]
+    roles = {"bladder_cavity": "force", "rectum_cavity": "force", "bone": "fixed"}
+    bnds = tuple(Boundary(tag=tag, name=name, role=roles.get(name, "free"),
+                          moving=name not in ("bone", "body"))
+                 for name, tag in PELVIS_FACET_TAGS.items())
+    return Scene(name="pelvis_phantom", subdomains=tuple(subs), boundaries=bnds, mesh=spec,
+                 base_dir=base_dir)
 
 
 def two_spheres(comm: MPI.Comm, *, mesh_size: float = 0.5, inner_radius: float = 3.0,

@@ -54,7 +54,7 @@ from femreg_fenicsx.exceptions import SceneError, SegmentationError, TargetError
 from femreg_fenicsx.misfit import DistanceMap, TargetSurface, self_intersections
 from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
 
-__all__ = ["DEFAULT_LABELS", "LabelSurfaces", "PHANTOM_ROLES", "check_segmentations", "check_surfaces",
+__all__ = ["DEFAULT_LABELS", "EXPECTED_EXTENTS", "LabelSurfaces", "PHANTOM_ROLES", "check_segmentations", "check_surfaces",
            "distance_map_from_labels", "label_surfaces", "read_labels", "scene_from_labels",
            "scene_from_surfaces", "targets_from_labels"]
 
@@ -72,6 +72,12 @@ BODY = "body"
 #: Plausible largest extent (cm) of one label region; outside it the units are off (a mm
 #: image read as cm makes a 4 cm prostate 40 "cm" wide).
 EXTENT_RANGE = (0.2, 100.0)
+#: Plausible largest extents (cm) of the phantom's organs by name (adult pelvis), the ranges
+#: :func:`check_segmentations` uses for these names (others: :data:`EXTENT_RANGE`).
+EXPECTED_EXTENTS: dict[str, tuple[float, float]] = {
+    "prostate": (1.5, 9.0), "bladder": (2.0, 20.0), "bladder_cavity": (0.5, 20.0),
+    "rectum": (1.0, 30.0), "rectum_cavity": (0.3, 30.0), "bone": (2.0, 60.0),
+    "tissue": (3.0, 80.0)}
 
 
 # --- label images -----------------------------------------------------------------------------
@@ -109,10 +115,13 @@ def _label_array(img: Any, where: str) -> np.ndarray:
 
     a = sitk.GetArrayFromImage(img).transpose(2, 1, 0)
     if not np.issubdtype(a.dtype, np.integer):
-        if not np.all(np.isfinite(a)) or np.any(a != np.round(a)):
-            raise SegmentationError(f"{where}: voxel values are not integers (a label image "
-                                    "holds one integer label per voxel; is this an intensity "
-                                    "image?)")
+        bad = ~np.isfinite(a) | (a != np.round(a))
+        if np.any(bad):
+            examples = np.unique(a[bad])[:5].tolist()
+            raise SegmentationError(f"{where}: {int(bad.sum())} voxel values are not integers "
+                                    f"(e.g. {examples}; a label image holds one integer label "
+                                    "per voxel; is this an intensity image or an interpolated "
+                                    "resampling?)")
     return np.ascontiguousarray(a.astype(np.int32))
 
 
@@ -511,7 +520,7 @@ def _build_scene(surf: LabelSurfaces, labels: dict[str, int], *, reference: str,
                  estimate: Sequence[str], holes: Sequence[str], fixed: Sequence[str],
                  force: Sequence[str], E: Mapping[str, float] | None, nu: float,
                  organ_size: float, far_size: float, grading: float | None, out_dir: Path,
-                 name: str, where: str) -> tuple[Scene, Path]:
+                 name: str, where: str, record_labels: bool = True) -> tuple[Scene, Path]:
     msh, toml = out_dir / f"{name}.msh", out_dir / f"{name}.toml"
     info = _Labels(names={0: "outside", **{v: n for n, v in labels.items()}},
                    order={v: i for i, v in enumerate(labels.values())},
@@ -546,8 +555,11 @@ def _build_scene(surf: LabelSurfaces, labels: dict[str, int], *, reference: str,
     bnds = [Boundary(tag=tags[n], name=n,
                      role="fixed" if n in fixed else "force" if n in force else "free",
                      moving=not (n in fixed or n == BODY)) for n in order]
+    extra: dict[str, Any] = {}
+    if record_labels and "labels" in {f.name for f in dataclasses.fields(Scene)}:
+        extra["labels"] = dict(labels)  # the map the other day's label image is read with
     scene = Scene(name=name, subdomains=tuple(subs), boundaries=tuple(bnds),
-                  mesh=MeshSpec(file=msh.name), base_dir=out_dir.resolve())
+                  mesh=MeshSpec(file=msh.name), base_dir=out_dir.resolve(), **extra)
     stats = _mesh(surf, info, materials, {sd.tag: sd.name for sd in subs}, tags, organ_size=organ_size, far_size=far_size,
                   grading=grading, msh_path=msh, where=where)
     scene.to_toml(toml)
@@ -597,7 +609,8 @@ def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None,
                       organ_size: float = 0.25, far_size: float = 1.5,
                       grading: float | None = None, out_dir: Path | str = ".",
                       name: str = "scene", overwrite: bool = False,
-                      smoothing_iterations: int = 20) -> tuple[Scene, Path]:
+                      smoothing_iterations: int = 20, fixed_labels: Any | None = None,
+                      resample: bool = False) -> tuple[Scene, Path]:
     """A conforming tetrahedral scene from a planning-day label image: writes
     ``out_dir/<name>.msh`` and ``out_dir/<name>.toml`` (mesh path relative), an editable scene.
 
@@ -627,6 +640,13 @@ def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None,
         out_dir, name: Where the files go.
         overwrite: Replace existing files.
         smoothing_iterations: Windowed-sinc iterations on the label surfaces.
+        fixed_labels: The other day's label image (path or image), checked against this one
+            before anything is written (:func:`check_segmentations`: every organ on both
+            days, the same spacing and orientation unless ``resample``, extents that agree).
+        resample: The caller resamples one day onto the other (see
+            :func:`check_segmentations`).
+
+    Not collective (gmsh, serial): run it on one rank.
 
     Returns:
         (scene, path of the ``.msh``).
@@ -647,7 +667,10 @@ def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None,
     _check_sizes(organ_size, far_size)
     out_dir = _check_out(out_dir, name, overwrite)
     img, where = read_labels(label_image)
-    check_segmentations(img, None, labels, moving_name=where)
+    fixed_img, fixed_where = (None, None) if fixed_labels is None else \
+        read_labels(fixed_labels, "fixed label image")
+    check_segmentations(img, fixed_img, labels, moving_name=where, fixed_name=fixed_where,
+                        resample=resample)
     surf = label_surfaces(img, sorted(labels.values()), smoothing_iterations=smoothing_iterations)
     return _build_scene(surf, labels, reference=reference, estimate=list(estimate),
                         holes=list(holes), fixed=list(fixed), force=list(force), E=E, nu=nu,
@@ -677,15 +700,40 @@ def _signed_volume(V: np.ndarray, F: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", V[F[:, 0]], np.cross(V[F[:, 1]], V[F[:, 2]])).sum() / 6)
 
 
+def _oriented(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """The triangles of a closed surface consistently oriented, outward (VTK's
+    ``vtkPolyDataNormals``: consistency and auto-orientation; STL files, or facets exported
+    from a mesh, need not be)."""
+    from vtkmodules.vtkFiltersCore import vtkPolyDataNormals  # noqa: PLC0415
+
+    f = vtkPolyDataNormals()
+    f.SetInputData(_polydata(V, F))
+    f.SplittingOff()
+    f.ConsistencyOn()
+    f.AutoOrientNormalsOn()
+    f.ComputePointNormalsOff()
+    f.ComputeCellNormalsOff()
+    f.Update()
+    V2, F2 = _polydata_arrays(f.GetOutput())
+    if len(V2) != len(V) or len(F2) != len(F) or not np.allclose(V2, V):
+        return F
+    if _signed_volume(V, F2) < 0:
+        F2 = F2[:, ::-1]
+    return np.ascontiguousarray(F2)
+
+
 def check_surfaces(surfaces: Mapping[str, Path | str | tuple[np.ndarray, np.ndarray]], *,
-                   extent_range: tuple[float, float] = EXTENT_RANGE
+                   extent_range: tuple[float, float] = EXTENT_RANGE,
+                   scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None
                    ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Read and check organ surfaces (one closed surface per organ); returns name → (V, F).
+    """Read and check organ surfaces (one closed surface per organ); returns name → (V, F),
+    the triangles oriented consistently and outward. Not collective.
 
     Refused, naming the file and the organ: unreadable, not watertight (an edge not in
     exactly two triangles), self-intersecting (:func:`femreg_fenicsx.misfit.self_intersections`),
     two organs whose surfaces cross (overlap), an extent outside ``extent_range`` cm (units
-    off by 10×).
+    off by 10×); with ``scene_bounds`` ((lo, hi) corners of a scene mesh, cm): a surface
+    larger than twice the scene or centred outside it (units off by 10×).
     """
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     src: dict[str, str] = {}
@@ -711,7 +759,18 @@ def check_surfaces(surfaces: Mapping[str, Path | str | tuple[np.ndarray, np.ndar
                 f"{src[name]}: surface {name!r} is {ext:.4g} cm across, outside the plausible "
                 f"{extent_range[0]:g}–{extent_range[1]:g} cm: units off by 10x (mm read as "
                 "cm?)")
-        out[name] = (V, F)
+        if scene_bounds is not None:
+            lo_s, hi_s = (np.asarray(b, float) for b in scene_bounds)
+            e_scene = float(np.max(hi_s - lo_s))
+            mid = 0.5 * (V.min(axis=0) + V.max(axis=0))
+            if ext > 2.0 * e_scene or np.any(mid < lo_s - 0.25 * e_scene) \
+                    or np.any(mid > hi_s + 0.25 * e_scene):
+                raise SegmentationError(
+                    f"{src[name]}: surface {name!r} is {ext:.4g} cm across, centred at "
+                    f"{np.round(mid, 3).tolist()}, but the scene spans {e_scene:.4g} cm "
+                    f"({np.round(lo_s, 3).tolist()} to {np.round(hi_s, 3).tolist()}): units "
+                    "off by 10x (mm read as cm?)")
+        out[name] = (V, _oriented(V, F))
     names = list(out)
     for i, a in enumerate(names):
         for b in names[i + 1:]:
@@ -729,6 +788,24 @@ def check_surfaces(surfaces: Mapping[str, Path | str | tuple[np.ndarray, np.ndar
                 raise SegmentationError(f"{src[a]} and {src[b]}: surfaces {a!r} and {b!r} "
                                         "intersect (organs overlap)")
     return out
+
+
+def _refined(V: np.ndarray, F: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """(V, F) split linearly (VTK's ``vtkLinearSubdivisionFilter``, the geometry unchanged)
+    until the mean edge is at most ``edge``: gmsh's reparametrization of a discrete surface
+    coarser than the size it remeshes to made overlapping facets (gmsh 4.8)."""
+    from vtkmodules.vtkFiltersModeling import vtkLinearSubdivisionFilter  # noqa: PLC0415
+
+    E = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    mean = float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+    levels = max(0, math.ceil(math.log2(mean / edge))) if mean > edge else 0
+    if levels == 0:
+        return V, F
+    f = vtkLinearSubdivisionFilter()
+    f.SetInputData(_polydata(V, F))
+    f.SetNumberOfSubdivisions(min(levels, 4))
+    f.Update()
+    return _polydata_arrays(f.GetOutput())
 
 
 def _inside(V: np.ndarray, F: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -789,7 +866,7 @@ def scene_from_surfaces(surface_files: Mapping[str, Path | str | tuple[np.ndarra
     Vs, Fs, Ps = [], [], []
     off = 0
     for n in names:
-        V, F = surfs[n]
+        V, F = _refined(*surfs[n], 0.5 * organ_size)
         Vs.append(V)
         Fs.append(F + off)
         off += len(V)
@@ -800,7 +877,7 @@ def scene_from_surfaces(surface_files: Mapping[str, Path | str | tuple[np.ndarra
     return _build_scene(surf, labels, reference=reference, estimate=list(estimate),
                         holes=list(holes), fixed=list(fixed), force=list(force), E=E, nu=nu,
                         organ_size=organ_size, far_size=far_size, grading=grading,
-                        out_dir=out_dir, name=name, where="surfaces")
+                        out_dir=out_dir, name=name, where="surfaces", record_labels=False)
 
 
 # --- targets from the other day's labels ------------------------------------------------------
@@ -823,7 +900,8 @@ def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str
 
 def targets_from_labels(label_image: Any, labels: Mapping[str, int],
                         names: Sequence[str], *, smoothing_iterations: int = 20,
-                        passband: float = 0.01, target_size: float | None = None
+                        passband: float = 0.01, target_size: float | None = None,
+                        scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None
                         ) -> dict[str, TargetSurface]:
     """Target surfaces (cm, world frame) from the treatment day's label image.
 
@@ -838,13 +916,23 @@ def targets_from_labels(label_image: Any, labels: Mapping[str, int],
         label_image: Path or ``SimpleITK.Image`` (cm).
         labels: Name → value.
         names: The boundaries wanted (label names, or ``"body"``).
+        smoothing_iterations, passband: Of VTK's windowed-sinc filter.
+        target_size: Decimate to about this mean edge length (cm).
+        scene_bounds: (lo, hi) corners of the scene mesh (cm): refuse labels whose size does
+            not fit it (units off by 10×), and labels in pieces (:func:`check_segmentations`).
+
+    Not collective.
 
     Raises:
-        SegmentationError: a label is missing/empty, or its surface is not closed.
+        SegmentationError: a label is missing/empty, or its surface is not closed; with
+            ``scene_bounds``: its size does not fit the scene, or it is in pieces.
     """
     from skimage.measure import marching_cubes  # noqa: PLC0415
 
     img, where = read_labels(label_image)
+    if scene_bounds is not None:
+        check_segmentations(img, None, labels, moving_name=where, scene_bounds=scene_bounds,
+                            only=_subset(labels, names, where))
     a = _label_array(img, where)
     origin, spacing, D = _frame(img)
     out: dict[str, TargetSurface] = {}
@@ -908,28 +996,50 @@ def _axis_aligned(img: Any, where: str, resample: bool) -> Any:
 
 
 def distance_map_from_labels(label_image: Any, labels: Mapping[str, int], name: str, *,
-                             resample: bool = False) -> DistanceMap:
+                             resample: bool = False, smoothing: float = 1.0,
+                             scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None
+                             ) -> DistanceMap:
     """The paper's vector distance map d(x) = x − C(x) to the boundary of
     ``binary_fill_holes(mask of name)`` (as :func:`targets_from_labels`), on the image's
-    voxel-centre grid (cm, world frame).
+    voxel-centre grid (cm, world frame). Not collective.
 
-    SciPy's ``distance_transform_edt`` (``sampling`` = spacing, ``return_indices``) gives,
-    for each voxel, the nearest voxel centre across the boundary; the boundary is taken on
-    that voxel's face: the vector is shortened by the half-voxel exit distance along it
-    (sub-voxel correction), so d vanishes midway between inside and outside voxels.
+    The distance: SciPy's ``distance_transform_edt`` (``sampling`` = spacing,
+    ``return_indices``) gives, for each voxel, the nearest voxel centre across the boundary;
+    the boundary is taken on that voxel's face: the distance is shortened by the half-voxel
+    exit distance along the vector (sub-voxel correction), so it vanishes midway between
+    inside and outside voxels. The direction: the gradient of that signed distance smoothed by
+    a Gaussian of ``smoothing`` × the largest spacing (the nearest voxel's direction alone is
+    quantized: 0.5 cm vector errors at 0.1 × 0.1 × 0.3 cm where the distance is within
+    0.16 cm); where that gradient vanishes (medial points) the nearest voxel's direction.
 
     The grid of :class:`~femreg_fenicsx.misfit.DistanceMap` is axis-aligned (origin and
     positive spacing): flipped or permuted axes are reoriented exactly, a rotated image is
     refused unless ``resample`` (nearest neighbour onto an axis-aligned grid).
+
+    Args:
+        label_image: Path or ``SimpleITK.Image`` (cm).
+        labels: Name → value.
+        name: The boundary (a label name, or ``"body"``).
+        resample: Resample a rotated image onto an axis-aligned grid.
+        smoothing: Gaussian width of the direction, in units of the largest spacing (0: the
+            nearest voxel's direction).
+        scene_bounds: (lo, hi) corners of the scene mesh (cm): refuse labels whose size does
+            not fit it (units off by 10×, :func:`check_segmentations`).
+
+    Raises:
+        SegmentationError: the label is missing/empty, the image is rotated without
+            ``resample``, or its size does not fit ``scene_bounds``.
     """
     from scipy import ndimage  # noqa: PLC0415
 
     img, where = read_labels(label_image)
+    if scene_bounds is not None:
+        check_segmentations(img, None, labels, moving_name=where, scene_bounds=scene_bounds,
+                            only=_subset(labels, [name], where))
     img = _axis_aligned(img, where, resample)
     a = _label_array(img, where)
     origin, h, _ = _frame(img)
     mask = _filled_mask(a, labels, name, where)
-    n = np.array(a.shape)
     ijk = np.indices(a.shape).transpose(1, 2, 3, 0).astype(float)
     d = np.zeros(a.shape + (3,))
     for side in (mask, ~mask):  # voxels of `side` → nearest voxel of the other side
@@ -943,8 +1053,26 @@ def distance_map_from_labels(label_image: Any, labels: Mapping[str, int], name: 
             exit_ = np.min(np.where(np.abs(u) > 1e-12, 0.5 * h / np.abs(u), np.inf), axis=-1)
         shorten = np.where(r > 0, np.maximum(r - exit_, 0.0) / np.where(r > 0, r, 1.0), 0.0)
         d[side] = (vec * shorten[..., None])[side]
-    del n
+        del idx, vec, u
+    if smoothing > 0:
+        dist = np.linalg.norm(d, axis=-1)
+        phi = np.where(mask, -dist, dist)  # signed, positive outside
+        g = np.stack(np.gradient(ndimage.gaussian_filter(phi, sigma=smoothing * h.max() / h,
+                                                         mode="nearest"), *h), axis=-1)
+        gn = np.linalg.norm(g, axis=-1)
+        ok = gn > 0.2  # |grad| of a distance is 1; small where two sides are equally near
+        d[ok] = (phi[ok] / gn[ok])[:, None] * g[ok]
     return DistanceMap(origin=origin, spacing=h, values=d, name=name)
+
+
+def _subset(labels: Mapping[str, int], names: Sequence[str], where: str) -> list[str]:
+    """The label names of the boundaries ``names`` (``"body"``: every label)."""
+    if BODY in names:
+        return list(labels)
+    missing = [n for n in names if n not in labels]
+    if missing:
+        raise SegmentationError(f"{where}: no label {missing} in the label map {sorted(labels)}")
+    return list(names)
 
 
 # --- validation -------------------------------------------------------------------------------
@@ -952,16 +1080,17 @@ def distance_map_from_labels(label_image: Any, labels: Mapping[str, int], name: 
 def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int], *,
                         resample: bool = False, moving_name: str | None = None,
                         fixed_name: str | None = None,
-                        extent_range: tuple[float, float] = EXTENT_RANGE,
-                        scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None
-                        ) -> None:
+                        extents: Mapping[str, tuple[float, float]] | None = None,
+                        scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+                        only: Sequence[str] | None = None) -> None:
     """Refuse unusable label images before anything is written; the message names the file
     and the label.
 
     Per image (the planning day ``moving`` and, if given, the treatment day ``fixed``): the
     voxels are integers of the label map (or 0); every label is present (an organ missing from
     one day), non-empty and one connected piece (26-connectivity); each label's largest
-    extent lies in ``extent_range`` cm, and the body (all labels) fits ``scene_bounds``
+    extent lies in its range (``extents``, name → (lo, hi) cm, over :data:`EXPECTED_EXTENTS`
+    by name, else :data:`EXTENT_RANGE`), and the body (all labels) fits ``scene_bounds``
     ((lo, hi) corners of the scene mesh, cm) within a factor 2 when given (units off by 10×).
     Between the two days: the same spacing and orientation unless ``resample``, and each
     label's extent within a factor 3.
@@ -972,14 +1101,24 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
         resample: The caller resamples one day onto the other (spacing/orientation may
             differ).
         moving_name, fixed_name: Names for messages of in-memory images.
+        extents: Plausible (lo, hi) largest extent (cm) per label name.
+        scene_bounds: (lo, hi) corners of the scene mesh (cm).
+        only: Check presence, pieces and extents of these labels only (the others of the
+            map are still known values).
+
+    Not collective.
+
+    Raises:
+        SegmentationError: naming the file (or ``moving_name``/``fixed_name``) and label.
     """
     from scipy import ndimage  # noqa: PLC0415
 
     labels = _check_label_map(labels)
+    ranges = {**EXPECTED_EXTENTS, **(extents or {})}
     days = [("moving", moving, moving_name)]
     if fixed is not None:
         days.append(("fixed", fixed, fixed_name))
-    extents: dict[str, dict[str, float]] = {}
+    spans: dict[str, dict[str, float]] = {}
     frames = {}
     values = np.array(sorted(labels.values()))
     for day, src, nm in days:
@@ -996,6 +1135,8 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
         A = D * spacing[None, :]
         ext: dict[str, float] = {}
         for name, v in labels.items():
+            if only is not None and name not in only:
+                continue
             mask = a == v
             if v not in present:
                 raise SegmentationError(f"{where}: label {name!r} (value {v}) is missing or "
@@ -1014,11 +1155,12 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
                                 for z in (lo[2], hi[2])], float) - 0.5
             X = corners @ A.T
             e = float(np.ptp(X, axis=0).max())
-            if not extent_range[0] <= e <= extent_range[1]:
+            lo_e, hi_e = ranges.get(name, EXTENT_RANGE)
+            if not lo_e <= e <= hi_e:
                 raise SegmentationError(
                     f"{where}: label {name!r} is {e:.4g} cm across, outside the plausible "
-                    f"{extent_range[0]:g}–{extent_range[1]:g} cm: units off by 10x (an image "
-                    "in mm read as cm, or converted twice?)")
+                    f"{lo_e:g}–{hi_e:g} cm: units off by 10x (an image in mm read as cm, or "
+                    "converted twice?)")
             ext[name] = e
         if scene_bounds is not None:
             body = np.argwhere(np.isin(a, values))
@@ -1030,23 +1172,26 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
                 raise SegmentationError(
                     f"{where}: the labels span {e_img:.4g} cm but the scene mesh "
                     f"{e_scene:.4g} cm (ratio {e_img / e_scene:.3g}): units off by 10x?")
-        extents[day] = ext
+        spans[day] = ext
     if fixed is None:
         return
     (wm, hm, Dm), (wf, hf, Df) = frames["moving"], frames["fixed"]
     if not resample:
         if not np.allclose(hm, hf, rtol=1e-3):
-            raise SegmentationError(f"{wf}: spacing {hf.tolist()} cm differs from the moving "
-                                    f"image {wm}'s {hm.tolist()} (pass resample=True to "
-                                    "resample one onto the other)")
+            ratio = float(np.exp(np.mean(np.log(hf / hm))))
+            units = (f"; {ratio:.3g} times larger: units off by 10x (mm read as cm, or "
+                     "converted twice?)") if not 1 / 5 <= ratio <= 5 else ""
+            raise SegmentationError(f"{wf}: spacing {np.round(hf, 6).tolist()} cm differs from "
+                                    f"the moving image {wm}'s {np.round(hm, 6).tolist()}{units} "
+                                    "(pass resample=True to resample one onto the other)")
         if not np.allclose(Dm, Df, atol=1e-3):
             raise SegmentationError(f"{wf}: direction {Df.round(4).tolist()} differs from the "
                                     f"moving image {wm}'s {Dm.round(4).tolist()} (pass "
                                     "resample=True, or state the transform)")
-    for name in labels:
-        r = extents["fixed"][name] / extents["moving"][name]
+    for name in spans["moving"]:
+        r = spans["fixed"][name] / spans["moving"][name]
         if not 1 / 3 <= r <= 3:
             raise SegmentationError(
-                f"{wf}: label {name!r} is {extents['fixed'][name]:.4g} cm across, "
-                f"{r:.3g} times its extent in {wm} ({extents['moving'][name]:.4g} cm): units "
+                f"{wf}: label {name!r} is {spans['fixed'][name]:.4g} cm across, "
+                f"{r:.3g} times its extent in {wm} ({spans['moving'][name]:.4g} cm): units "
                 "off by 10x in one of them?")

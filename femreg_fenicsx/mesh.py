@@ -309,7 +309,8 @@ def _occ_ellipsoid(center: tuple[float, float, float], semi: tuple[float, float,
 
 def _pelvis_phantom_model(organ_size: float = 0.2, far_size: float = 2.5,
                           wall_thickness: float = 0.4, grading: float = 8.0,
-                          bone_size: float = 1.0, separate_walls: bool = False) -> None:
+                          bone_size: float = 1.0, wall_cells: float = 2.5,
+                          separate_walls: bool = False) -> None:
     """The pelvis phantom of the paper's clinical case (section 4.2), current gmsh model.
 
     Geometry :data:`PELVIS` (cm; +x left, +y posterior, +z superior): an elliptic-cylinder
@@ -330,21 +331,26 @@ def _pelvis_phantom_model(organ_size: float = 0.2, far_size: float = 2.5,
 
     Mesh size (gmsh Distance/Threshold fields): ``organ_size`` within ``organ_size`` of every
     organ surface, growing linearly to ``far_size`` at ``grading`` cm from them; on the bone
-    ``bone_size``. The defaults give ≈ 0.2 cm on the organs (≥ 2 cells through a 0.4 cm wall).
+    ``bone_size``; in the bladder and rectal walls at most ``wall_thickness / wall_cells``
+    (a size of half the thickness still lets a few percent of the tetrahedra reach from the
+    cavity to the outer surface; at 2.5 none did). The defaults give 0.2 cm on the organs,
+    0.16 cm in the walls.
     """
     h = _check_size("pelvis_phantom", "organ_size", organ_size)
     H = _check_size("pelvis_phantom", "far_size", far_size)
     t = _check_size("pelvis_phantom", "wall_thickness", wall_thickness)
     d = _check_size("pelvis_phantom", "grading", grading)
     hb = _check_size("pelvis_phantom", "bone_size", bone_size)
+    _check_size("pelvis_phantom", "wall_cells", wall_cells)
     if H < h:
         raise SceneError(f"pelvis_phantom: far_size = {H} must be >= organ_size = {h}")
     if not isinstance(separate_walls, bool):
         raise SceneError(f"pelvis_phantom: separate_walls = {separate_walls!r}, expected "
                          "true or false")
     g = PELVIS
-    if not t < 0.5 * min(*g.bladder_semi_axes, *g.rectum_semi_axes):
-        raise SceneError(f"pelvis_phantom: wall_thickness = {t} cm leaves no cavity")
+    if not t <= min(*g.bladder_semi_axes, *g.rectum_semi_axes) - 0.5:
+        raise SceneError(f"pelvis_phantom: wall_thickness = {t} cm leaves a cavity thinner "
+                         "than 1 cm")
     occ = gmsh.model.occ
     z0, z1 = g.body_z
     ext = occ.extrude([(2, occ.addDisk(0.0, 0.0, z0, *g.body_semi_axes))], 0.0, 0.0, z1 - z0)
@@ -416,8 +422,11 @@ def _pelvis_phantom_model(organ_size: float = 0.2, far_size: float = 2.5,
     # graded size: fine on the organs, coarse far away
     fld = gmsh.model.mesh.field
     organ = [s for n, ss in facets.items() if n not in ("bone", "body") for s in ss]
+    cavities = facets["bladder_cavity"] + facets["rectum_cavity"]
+    hw = min(h, t / wall_cells)
     fields = []
-    for surfs, size_min, dist_min in ((organ, h, h), (facets["bone"], hb, 0.0)):
+    for surfs, size_min, dist_min in ((organ, h, h), (facets["bone"], hb, 0.0),
+                                      (cavities, hw, t)):
         dist = fld.add("Distance")
         _set_field_numbers(dist, ("SurfacesList", "FacesList"), surfs)
         thr = fld.add("Threshold")
@@ -864,7 +873,8 @@ PELVIS_NU = 0.4
 def pelvis_phantom_scene(*, E_tissue: float = 10.0, E_prostate: float = 100.0,
                          nu: float = PELVIS_NU, organ_size: float = 0.2,
                          far_size: float = 2.5, wall_thickness: float = 0.4,
-                         separate_walls: bool = False, msh_file: str | None = None,
+                         wall_cells: float = 2.5, separate_walls: bool = False,
+                         msh_file: str | None = None,
                          base_dir: Path | str = ".") -> Scene:
     """The pelvis phantom (paper section 4.2, the ``pelvis_phantom`` builder): tissue (with
     the bladder and rectal walls) the reference, the prostate's E estimated (initial guess
@@ -883,14 +893,14 @@ def pelvis_phantom_scene(*, E_tissue: float = 10.0, E_prostate: float = 100.0,
 
     Args:
         E_tissue, E_prostate, nu: Materials (ν: :data:`PELVIS_NU`).
-        organ_size, far_size, wall_thickness, separate_walls: ``pelvis_phantom`` builder
-            parameters (cm).
+        organ_size, far_size, wall_thickness, wall_cells, separate_walls:
+            ``pelvis_phantom`` builder parameters (cm).
         msh_file: A ``.msh`` file to use instead of the builder.
         base_dir: Directory that a relative ``msh_file`` is resolved against.
     """
     if msh_file is None:
         params: dict[str, Any] = {"organ_size": organ_size, "far_size": far_size,
-                                  "wall_thickness": wall_thickness}
+                                  "wall_thickness": wall_thickness, "wall_cells": wall_cells}
         if separate_walls:
             params["separate_walls"] = True
         spec = MeshSpec(builder="pelvis_phantom", params=params)

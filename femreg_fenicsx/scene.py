@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import numbers
+import re
 import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -178,6 +179,9 @@ class Scene:
         law: ``"linear"`` (default: small-strain isotropic elasticity), or a hyperelastic
             strain energy of :data:`LAWS`: ``"saint-venant-kirchhoff"``, ``"neo-hookean"``
             (Newton; see :mod:`femreg_fenicsx.nonlinear`).
+        labels: For a scene made from a label image (``femreg scene-from-labels``): the
+            label value of each named region of that image (name → positive integer), so
+            that the other day's label image can be read with the same map. Empty otherwise.
     """
 
     name: str
@@ -187,9 +191,11 @@ class Scene:
     base_dir: Path = Path(".")
     discretization: str = "P1"
     law: str = "linear"
+    labels: Mapping[str, int] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "subdomains", tuple(self.subdomains))
+        object.__setattr__(self, "labels", _check_labels(self.labels))
         object.__setattr__(self, "boundaries", tuple(self.boundaries))
         object.__setattr__(self, "base_dir", Path(self.base_dir))
         _check_name("scene", self.name)
@@ -325,6 +331,8 @@ class Scene:
             out["discretization"] = self.discretization
         if self.law != "linear":
             out["law"] = self.law
+        if self.labels:
+            out["labels"] = dict(self.labels)
         out.update({
             "mesh": mesh,
             "subdomain": [dataclasses.asdict(s) for s in self.subdomains],
@@ -343,7 +351,22 @@ class Scene:
 _SUB_KEYS = {f.name for f in dataclasses.fields(Subdomain)}
 _BND_KEYS = {f.name for f in dataclasses.fields(Boundary)}
 _MESH_KEYS = {"file", "builder", "params"}
-_TOP_KEYS = {"name", "mesh", "subdomain", "boundary", "discretization", "law"}
+_TOP_KEYS = {"name", "mesh", "subdomain", "boundary", "discretization", "law", "labels"}
+
+
+def _check_labels(labels: Any) -> dict[str, int]:
+    """A scene's label map: names to distinct positive integers."""
+    if not isinstance(labels, Mapping):
+        raise SceneError(f"labels must be a table of name = value, got {labels!r}")
+    out: dict[str, int] = {}
+    for name, value in labels.items():
+        _check_name("labels", name)
+        if not is_integer(value) or int(value) <= 0:
+            raise SceneError(f"labels: {name} = {value!r}, expected a positive integer label value")
+        if int(value) in out.values():
+            raise SceneError(f"labels: value {int(value)} is given to more than one name")
+        out[name] = int(value)
+    return out
 
 
 def _check_keys(where: str, got: Iterable[str], allowed: set[str]) -> None:
@@ -389,7 +412,7 @@ def _from_dict(cls: type[Scene], data: Mapping[str, Any], base_dir: Path) -> Sce
             raise SceneError(f"{where}: {err}") from None
     return cls(name=data["name"], subdomains=tuple(subs), boundaries=tuple(bnds), mesh=mesh,
                base_dir=base_dir, discretization=data.get("discretization", "P1"),
-               law=data.get("law", "linear"))
+               law=data.get("law", "linear"), labels=data.get("labels", {}))
 
 
 def _toml_value(v: Any) -> str:
@@ -420,6 +443,10 @@ def _dump_toml(d: Mapping[str, Any]) -> str:
     if mesh.get("params"):
         lines += ["", "[mesh.params]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in mesh["params"].items()]
+    if d.get("labels"):
+        lines += ["", "[labels]"]
+        lines += [f"{k if re.fullmatch(r'[A-Za-z0-9_-]+', k) else json.dumps(k)} = "
+                  f"{_toml_value(v)}" for k, v in d["labels"].items()]
     for table in ("subdomain", "boundary"):
         for entry in d[table]:
             lines += ["", f"[[{table}]]"]

@@ -81,6 +81,22 @@ def test_toml_round_trip_builder_scene_with_params_and_odd_strings(rank_tmp):
     assert back.is_floating is False
 
 
+def test_label_map_round_trip_and_validation(rank_tmp):
+    """A scene made from a label image records its label map (``[labels]``), odd names
+    quoted; bad maps are refused naming the entry."""
+    labels = {"tissue": 1, "prostate": 2, "my organ": 9}
+    scene = Scene.from_dict({**good_dict(), "labels": labels}, base_dir=rank_tmp)
+    scene.to_toml(rank_tmp / "s.toml")
+    assert '"my organ" = 9' in (rank_tmp / "s.toml").read_text()
+    back = Scene.from_toml(rank_tmp / "s.toml")
+    assert back == scene and dict(back.labels) == labels
+    assert "[labels]" not in Scene.from_dict(good_dict(), base_dir=rank_tmp).to_toml()
+    for bad, msg in (({"a": 0}, "positive integer"), ({"a": 1.5}, "positive integer"),
+                     ({"a": 1, "b": 1}, "more than one name"), ([1, 2], "table")):
+        with pytest.raises(SceneError, match=msg):
+            Scene.from_dict({**good_dict(), "labels": bad})
+
+
 def test_shipped_scene_round_trip(rank_tmp):
     scene = Scene.from_toml(SPHERES_TOML)
     scene.to_toml(rank_tmp / "spheres.toml")

@@ -317,7 +317,7 @@ def _pelvis_phantom_model(organ_size: float = 0.2, far_size: float = 2.5,
     body (36 × 24 cm, 15 cm high) of tissue; the prostate (≈ 4 × 3 × 3 cm); above it the
     bladder and behind it the rectum, hollow: a wall of ``wall_thickness`` around a cavity
     (the cavity ellipsoid's semi-axes are the wall's minus the thickness); the pelvic bone, a
-    torus around them (≥ 2.3 cm away). The prostate touches the bladder neck and the rectal
+    torus around them (≈ 2.5 cm away). The prostate touches the bladder neck and the rectal
     wall with conforming interfaces (OCC fragment). Bone and cavities are holes in the mesh.
 
     Volume tags (:data:`PELVIS_CELL_TAGS`): 1 ``"tissue"`` (with the bladder and rectal walls,
@@ -442,7 +442,7 @@ def _pelvis_phantom_model(organ_size: float = 0.2, far_size: float = 2.5,
     for opt, val in (("Mesh.CharacteristicLengthFromPoints", 0),
                      ("Mesh.CharacteristicLengthFromCurvature", 0),
                      ("Mesh.CharacteristicLengthExtendFromBoundary", 0),
-                     ("Mesh.CharacteristicLengthMin", 0.5 * h),
+                     ("Mesh.CharacteristicLengthMin", 0.5 * min(h, hw)),
                      ("Mesh.CharacteristicLengthMax", H),
                      ("Mesh.Algorithm3D", 1),  # Delaunay: deterministic
                      ("Mesh.Optimize", 1)):

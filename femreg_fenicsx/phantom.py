@@ -50,7 +50,8 @@ from femreg_fenicsx.nodes import block_node_ids, node_set, surface_triangles
 from femreg_fenicsx.nonlinear import forward_problem
 from femreg_fenicsx.scene import Scene
 
-__all__ = ["PATIENTS", "PHANTOM_LABELS", "PHANTOM_LANDMARKS", "Landmark", "PhantomPatient",
+__all__ = ["PAINT_ORDER", "PATIENTS", "PHANTOM_LABELS", "PHANTOM_LANDMARKS", "Landmark",
+           "PhantomPatient",
            "Treatment", "displacement_at", "displacement_on_grid", "hidden_forces",
            "hidden_pressure", "landmarks", "phantom_surfaces", "treatment_day"]
 
@@ -330,8 +331,10 @@ def displacement_on_grid(u: dolfinx.fem.Function, origin: Sequence[float],
     Evaluated at every voxel of the full grid (no coarser grid): each rank scan-converts its
     owned tetrahedra (the voxel centres in each cell's bounding box, tested by barycentric
     coordinates, ``max_pairs`` cell–voxel candidates at a time), and the ranks' results are
-    summed. Measured on the default phantom (80k dofs), 360 × 240 × 50 voxels of
-    0.1 × 0.1 × 0.3 cm: see the report of issue 9 / tests.
+    summed. Measured on the default phantom (104k dofs, 1 rank of a loaded 2-core machine):
+    the paper's grid over the body, 360 × 240 × 50 voxels of 0.1 × 0.1 × 0.3 cm, in 11–18 s
+    and ~150 MB (the cost grows with the body volume over the voxel volume, not with the
+    mesh); a caller that needs it faster can evaluate a coarser grid and interpolate.
     """
     o, sp, n, D = _grid_frame(origin, spacing, size, direction)
     V = u.function_space
@@ -398,11 +401,14 @@ def _is_closed(F: np.ndarray) -> bool:
     return bool(len(F)) and bool(np.all(counts == 2))
 
 
-def _patch_closing(wall: np.ndarray, prostate: np.ndarray) -> np.ndarray:
+def _patch_closing(wall: np.ndarray, prostate: np.ndarray, walls: Sequence[np.ndarray]
+                   ) -> np.ndarray:
     """The triangles of ``prostate`` that close the open surface ``wall`` (the prostate's
     patch shared with that organ): the connected piece of the prostate surface, cut along
-    the edges it shares with ``wall``, whose union with ``wall`` is closed."""
-    rim = {tuple(e) for e in _edges(wall).tolist()}
+    the edges it shares with any of ``walls`` (all organs touching it, ``wall`` among them:
+    cut along one rim only, the rest of the prostate would close ``wall`` too, as the
+    surface of the union), whose union with ``wall`` is closed."""
+    rim = {tuple(e) for w in walls for e in _edges(w).tolist()}
     E = _edges(prostate)
     m = len(prostate)
     tri = np.tile(np.arange(m), 3)
@@ -453,11 +459,12 @@ def phantom_surfaces(meshdata: MeshData, u: dolfinx.fem.Function | None = None
         coords[np.searchsorted(ids, s.node_ids)] = s.coords
     if u is not None:
         coords = coords + _global_vertex_values(V, u, ids, node_ids)
+    walls = (tris["bladder"], tris["rectum"])
     regions = {"tissue": tris["body"], "prostate": tris["prostate"],
-               "bladder": np.concatenate([tris["bladder"],
-                                          _patch_closing(tris["bladder"], tris["prostate"])]),
-               "rectum": np.concatenate([tris["rectum"],
-                                         _patch_closing(tris["rectum"], tris["prostate"])]),
+               "bladder": np.concatenate([tris["bladder"], _patch_closing(
+                   tris["bladder"], tris["prostate"], walls)]),
+               "rectum": np.concatenate([tris["rectum"], _patch_closing(
+                   tris["rectum"], tris["prostate"], walls)]),
                "bladder_cavity": tris["bladder_cavity"],
                "rectum_cavity": tris["rectum_cavity"], "bone": tris["bone"]}
     out = {}

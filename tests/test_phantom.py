@@ -118,7 +118,9 @@ def test_conforming_interfaces(md):
     for organ in ("bladder", "rectum"):
         n_wall = md.comm.allreduce(int(np.sum(md.facet_tags.values == tags[organ])))
         n_closed = len(surf[organ][1])
-        assert n_closed - n_wall >= 10, (organ, n_closed, n_wall)  # the shared patch
+        n_prostate = md.comm.allreduce(int(np.sum(md.facet_tags.values == tags["prostate"])))
+        # the shared patch: part of the prostate surface, not the rest of it
+        assert 10 <= n_closed - n_wall < 0.4 * n_prostate, (organ, n_closed, n_wall)
         prostate = {tuple(p) for p in np.round(surf["prostate"][0], 9).tolist()}
         shared = [tuple(p) in prostate for p in np.round(surf[organ][0], 9).tolist()]
         assert sum(shared) >= 10, organ
@@ -255,3 +257,31 @@ def test_patient_lookup():
     assert [p.ratio for p in phantom.PATIENTS.values()] == [12.0, 35.0]
     with pytest.raises(SceneError, match="unknown phantom patient"):
         phantom._patient("patient3")
+
+
+@pytest.mark.serial
+def test_label_images_of_both_days(md, treatments):
+    """phantom_surfaces paints with rasterize.label_image: every label, organ volumes as
+    built (the bladder and rectum filled without the prostate)."""
+    sitk = pytest.importorskip("SimpleITK")
+    pytest.importorskip("vtk")
+    from femreg_fenicsx.imaging import rasterize
+
+    assert rasterize.PHANTOM_LABELS == phantom.PHANTOM_LABELS
+    g = meshmod.PELVIS
+    ref = sitk.Image(180, 120, 50, sitk.sitkUInt8)
+    ref.SetOrigin((-17.9, -11.9, -7.85))
+    ref.SetSpacing((0.2, 0.2, 0.3))
+    vox = 0.2 * 0.2 * 0.3
+    ellipsoid = {n: 4 / 3 * np.pi * np.prod(getattr(g, f"{n}_semi_axes"))
+                 for n in ("bladder", "rectum")}
+    for u in (None, treatments["patient1"].u):
+        surf = phantom.phantom_surfaces(md, u)
+        lab = sitk.GetArrayFromImage(rasterize.label_image(surf, ref, order=phantom.PAINT_ORDER))
+        assert set(np.unique(lab).tolist()) == set(range(8))
+        vol = {n: vox * np.count_nonzero(lab == v) for n, v in phantom.PHANTOM_LABELS.items()}
+        assert 15.0 < vol["prostate"] < 21.0, vol
+        for organ in ("bladder", "rectum"):
+            filled = vol[organ] + vol[f"{organ}_cavity"]
+            lo, hi = (0.95, 1.05) if u is None else (1.05, 2.0)  # treatment day: fuller
+            assert lo < filled / ellipsoid[organ] < hi, (organ, u is None, filled)

@@ -21,7 +21,7 @@ from femreg_fenicsx import mesh as meshmod
 from femreg_fenicsx import phantom
 from femreg_fenicsx.forward import ForwardProblem
 from femreg_fenicsx.misfit import point_triangle_closest
-from femreg_fenicsx.nodes import block_node_ids, node_set
+from femreg_fenicsx.nodes import block_node_ids, node_set, surface_triangles
 from femreg_fenicsx.exceptions import SceneError
 from femreg_fenicsx.scene import Scene
 
@@ -109,6 +109,14 @@ def test_walls_have_two_cells_through_thickness(session_dir):
         assert touching > 100 and spanning == 0, (inner, spanning, touching)
 
 
+def _n_triangles(md, tag):
+    """Number of facets tagged ``tag`` (each once, whichever ranks hold it). Collective."""
+    V = compat.vector_space(md.mesh, 1)
+    ids = block_node_ids(V)
+    nodes = node_set(V, md.facet_tags, [tag], name=str(tag), node_ids=ids)
+    return len(surface_triangles(V, md.facet_tags, tag, nodes, ids))
+
+
 def test_conforming_interfaces(md):
     """The prostate shares mesh faces with the bladder neck and the rectal wall: a piece of
     its surface closes each organ's open outer wall."""
@@ -116,9 +124,8 @@ def test_conforming_interfaces(md):
     assert set(surf) == set(phantom.PHANTOM_LABELS)
     tags = meshmod.PELVIS_FACET_TAGS
     for organ in ("bladder", "rectum"):
-        n_wall = md.comm.allreduce(int(np.sum(md.facet_tags.values == tags[organ])))
+        n_wall, n_prostate = (_n_triangles(md, tags[n]) for n in (organ, "prostate"))
         n_closed = len(surf[organ][1])
-        n_prostate = md.comm.allreduce(int(np.sum(md.facet_tags.values == tags["prostate"])))
         # the shared patch: part of the prostate surface, not the rest of it
         assert 10 <= n_closed - n_wall < 0.4 * n_prostate, (organ, n_closed, n_wall)
         prostate = {tuple(p) for p in np.round(surf["prostate"][0], 9).tolist()}

@@ -171,8 +171,8 @@ def test_registration_recovers_known_field(pair, registered, method):
 
 
 def test_competitor_time_budget(registered):
-    """Both registrations of the test's pair (crop of ~330k voxels) within 90 s together on 2
-    shared cores (measured 30-50 s under a load of 4-6)."""
+    """Both registrations of the test's pair (crop of 92 x 82 x 28 voxels) within 90 s
+    together on 2 shared cores (measured 30-50 s under a load of 4-6)."""
     assert registered["wall"] < 90, registered["wall"]
 
 

@@ -17,6 +17,16 @@ configuration; the functions here therefore name their arguments ``planning`` an
 Every method returns a :class:`Registration`: its name, wall time, the forward field as a
 SimpleITK vector image in the world frame, the parameters used, and ``map_points`` (trilinear
 on that field) to send planning-day points to their treatment-day positions.
+
+**Speed.** Register in a region of interest around the prostate (``roi=box_around(organ
+points, 4.0)``): on a 360 × 240 × 50 image at 0.1 × 0.1 × 0.3 cm the ±4 cm box is 122 × 112 × 38
+voxels, where the defaults took 7–10 s (Demons) and 50–65 s (B-spline) on this project's
+2-core machine under a load of 4–6 (measured December 2026, SimpleITK 2.6.0). The B-spline
+cost is set by ``max_samples`` × iterations × control points, hardly by the image size.
+
+**Which tools.** Both methods are SimpleITK (installed with the imaging extras); elastix is
+not needed: PyPI's ``itk-elastix`` 0.25.4 resolves (pip's dry run) with seven ITK 5.4.7
+wheels for the same B-spline/Mattes/L-BFGS-B family.
 """
 
 from __future__ import annotations

@@ -543,3 +543,19 @@ def test_bad_surfaces_refused(defect, tmp_path):
         # target surfaces in mm read as cm, against an existing scene's box
         with _refused(out, "10x", files["organ"], "organ"):
             sg.check_surfaces({"organ": files["organ"]}, scene_bounds=((-4, -4, -4), (4, 4, 4)))
+
+
+def test_hole_through_the_skin(tmp_path):
+    """A fixed hole that crosses the body's surface (bone cut by the skin): its surface and
+    the skin meet along lines where gmsh 4.8 could not parametrize the merged surface."""
+    k = case_a()
+    b = k.X - (k.c + np.array([0.0, 0.0, -1.2]))
+    k.paint(5, (np.abs(b[..., 0]) <= 3.5) & (np.abs(b[..., 1]) <= 0.5)
+            & (np.abs(b[..., 2]) <= 0.3) & (k.a > 0))
+    scene, _ = sg.scene_from_labels(k.image(), LABELS_A, **ROLES_A, **SIZES_A, out_dir=tmp_path)
+    md = meshmod.for_scene(Scene.from_toml(tmp_path / "scene.toml"), MPI.COMM_SELF)
+    _, _, fcells, ftag, _ = _topology(md)
+    ncell = np.array([len(c) for c in fcells])
+    for name in ("bone", "body", "sac_cavity"):
+        assert np.all(ncell[ftag == scene.boundary(name).tag] == 1), name
+    assert np.all(ftag[ncell == 1] > 0)

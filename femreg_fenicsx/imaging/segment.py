@@ -383,9 +383,62 @@ def _gmsh_failure(gmsh: Any, err: Exception, surface_pairs: Mapping[int, tuple[i
         f"{' | '.join(s.strip() for s in last)}")
 
 
+def _decimated(V: np.ndarray, F: np.ndarray, pid: np.ndarray, edge: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each patch (triangles of one ``pid``) decimated by VTK's ``vtkDecimatePro`` towards
+    the mean edge length ``edge[pid]``, its border vertices kept (boundary vertex deletion
+    off, topology preserved), so that touching patches still share their border lines.
+    DecimatePro only deletes vertices: the kept ones are the input's, found by an id array.
+    gmsh's reparametrization and meshing time grows with the input triangles (a pelvis at
+    0.1 × 0.1 × 0.3 cm: ~1M surface-net triangles on the skin and the bone).
+
+    Returns:
+        (V, F, pid) of the decimated surface.
+    """
+    from vtkmodules.util.numpy_support import numpy_to_vtk, vtk_to_numpy  # noqa: PLC0415
+    from vtkmodules.vtkFiltersCore import vtkDecimatePro  # noqa: PLC0415
+
+    Fs, Ps = [], []
+    for k in range(len(edge)):
+        Fk = F[pid == k]
+        if not len(Fk):
+            continue
+        Ek = np.concatenate([Fk[:, [0, 1]], Fk[:, [1, 2]], Fk[:, [2, 0]]])
+        now = float(np.linalg.norm(V[Ek[:, 0]] - V[Ek[:, 1]], axis=1).mean())
+        keep = (now / edge[k]) ** 2  # triangle count ∝ 1 / edge²
+        if keep > 0.7 or len(Fk) < 200:
+            Fs.append(Fk)
+            Ps.append(np.full(len(Fk), k))
+            continue
+        used = np.unique(Fk)
+        local = np.searchsorted(used, Fk)
+        pd = _polydata(V[used], local)
+        ids = numpy_to_vtk(used.astype(np.int64), deep=True)
+        ids.SetName("ids")
+        pd.GetPointData().AddArray(ids)
+        dec = vtkDecimatePro()
+        dec.SetInputData(pd)
+        dec.SetTargetReduction(1.0 - max(keep, 200.0 / len(Fk)))
+        dec.PreserveTopologyOn()
+        dec.BoundaryVertexDeletionOff()
+        dec.SplittingOff()
+        dec.SetFeatureAngle(180.0)
+        dec.Update()
+        out = dec.GetOutput()
+        _, Fd = _polydata_arrays(out)
+        back = vtk_to_numpy(out.GetPointData().GetArray("ids")).astype(np.int64)
+        Fs.append(back[Fd])
+        Ps.append(np.full(len(Fd), k))
+    F2 = np.concatenate(Fs)
+    used = np.unique(F2)
+    return V[used], np.searchsorted(used, F2), np.concatenate(Ps)
+
+
 def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
-          subdomain_names: Mapping[int, str], tags: Mapping[str, int], *, organ_size: float, far_size: float,
-          grading: float | None, msh_path: Path, where: str) -> dict[str, Any]:
+          subdomain_names: Mapping[int, str], tags: Mapping[str, int], *, organ_size: float,
+          far_size: float, grading: float | None, msh_path: Path, where: str,
+          fixed_names: frozenset[str] = frozenset(), fixed_size: float | None = None,
+          decimate: bool = False) -> dict[str, Any]:
     """Conforming tetrahedra of the label regions bounded by ``surf`` (current gmsh model),
     written to ``msh_path``.
 
@@ -393,20 +446,39 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
         materials: non-hole label value → cell tag of its subdomain.
         subdomain_names: cell tag → subdomain name.
         tags: boundary name → facet tag.
+        fixed_names: Boundaries meshed at ``fixed_size`` (default ``organ_size``), not
+            ``organ_size``: fixed, not moving surfaces such as bone.
+        decimate: Decimate the input patches towards 0.4 × their target size first.
 
     Returns:
         Statistics (cells, nodes, facets per boundary, time).
     """
     t0 = time.perf_counter()
-    keep = ~(np.vectorize(labels.is_void)(surf.pairs[:, 0])
-             & np.vectorize(labels.is_void)(surf.pairs[:, 1]))
-    F, P = surf.triangles[keep], surf.pairs[keep]
+    # void|void patches (a hole against the outside or another hole) bound no volume but are
+    # kept through the classification: where a hole reaches the body's surface (bone cut by
+    # the skin or the image border) they make the lines where the skin and the hole's
+    # surface meet non-manifold, so that gmsh splits the patches there (without them the
+    # skin and the hole's surface merged into one surface gmsh 4.8 could not parametrize:
+    # "Invalid exterior boundary mesh for parametrization"); they get no physical group
+    F, P = surf.triangles, surf.pairs
     used = np.unique(F)
     renum = np.full(len(surf.vertices), -1, dtype=np.int64)
     renum[used] = np.arange(len(used))
     V, F = surf.vertices[used], renum[F]
     upairs, pid = np.unique(P, axis=0, return_inverse=True)
     pid = pid.ravel()
+    fixed_size = organ_size if fixed_size is None else fixed_size
+
+    def size_of(name: str) -> float:
+        return far_size if name == BODY else fixed_size if name in fixed_names else organ_size
+
+    if decimate:
+        t_dec = time.perf_counter()
+        n_in = len(F)
+        V, F, pid = _decimated(V, F, pid, np.array([0.4 * size_of(labels.boundary_name(a, b))
+                                                    for a, b in upairs]))
+        log.info("%s: surface decimated from %d to %d triangles in %.1f s", where, n_in,
+                 len(F), time.perf_counter() - t_dec)
     with _Gmsh() as gmsh:
         mesh = gmsh.model.mesh
         for k in range(len(upairs)):
@@ -433,24 +505,32 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
                 raise SegmentationError(f"{where}: gmsh's surface classification mixed the "
                                         f"label pairs {[tuple(upairs[g]) for g in got if g >= 0]}")
             patch[s] = got.pop()
-        spairs = {s: (int(upairs[p][0]), int(upairs[p][1])) for s, p in patch.items()}
-        organ = [s for s, (a, b) in spairs.items() if labels.boundary_name(a, b) != BODY]
+        spairs = {s: (int(upairs[p][0]), int(upairs[p][1])) for s, p in patch.items()
+                  if not (labels.is_void(int(upairs[p][0])) and labels.is_void(int(upairs[p][1])))}
+        names_of = {s: labels.boundary_name(a, b) for s, (a, b) in spairs.items()}
         fld = mesh.field
-        if organ:
+        thresholds = []
+        for size in sorted({size_of(n) for n in names_of.values() if n != BODY}):
+            group = [s for s, n in names_of.items() if n != BODY and size_of(n) == size]
             dist = fld.add("Distance")
-            _set_field_list(gmsh, dist, ("SurfacesList", "FacesList"), organ)
+            _set_field_list(gmsh, dist, ("SurfacesList", "FacesList"), group)
             thr = fld.add("Threshold")
             fld.setNumber(thr, "InField", dist)
-            fld.setNumber(thr, "SizeMin", organ_size)
+            fld.setNumber(thr, "SizeMin", size)
             fld.setNumber(thr, "SizeMax", far_size)
-            fld.setNumber(thr, "DistMin", 0.5 * organ_size)
+            fld.setNumber(thr, "DistMin", 0.5 * size)
             fld.setNumber(thr, "DistMax", 4.0 * far_size if grading is None else grading)
-            fld.setAsBackgroundMesh(thr)
-        else:
-            gmsh.option.setNumber("Mesh.MeshSizeMax", far_size)
+            thresholds.append(thr)
+        if len(thresholds) > 1:
+            low = fld.add("Min")
+            _set_field_list(gmsh, low, ("FieldsList",), thresholds)
+            fld.setAsBackgroundMesh(low)
+        elif thresholds:
+            fld.setAsBackgroundMesh(thresholds[0])
         for opt, val in (("Mesh.MeshSizeFromPoints", 0), ("Mesh.MeshSizeFromCurvature", 0),
                          ("Mesh.MeshSizeExtendFromBoundary", 0), ("Mesh.Algorithm3D", 1),
-                         ("Mesh.Optimize", 1), ("Mesh.MeshSizeMin", 0.25 * organ_size),
+                         ("Mesh.Optimize", 1),
+                         ("Mesh.MeshSizeMin", 0.25 * min(organ_size, fixed_size)),
                          ("Mesh.MeshSizeMax", far_size)):
             gmsh.option.setNumber(opt, val)
         try:
@@ -508,6 +588,7 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
         stats["nodes"] = int(len(mesh.getNodes()[0]))
         msh_path.parent.mkdir(parents=True, exist_ok=True)
         gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
+        gmsh.option.setNumber("Mesh.Binary", 1)  # 3x smaller and faster (gmsh opens it)
         gmsh.option.setNumber("Mesh.SaveAll", 0)
         gmsh.write(str(msh_path))
     stats["seconds"] = time.perf_counter() - t0
@@ -520,7 +601,8 @@ def _build_scene(surf: LabelSurfaces, labels: dict[str, int], *, reference: str,
                  estimate: Sequence[str], holes: Sequence[str], fixed: Sequence[str],
                  force: Sequence[str], E: Mapping[str, float] | None, nu: float,
                  organ_size: float, far_size: float, grading: float | None, out_dir: Path,
-                 name: str, where: str, record_labels: bool = True) -> tuple[Scene, Path]:
+                 name: str, where: str, record_labels: bool = True,
+                 fixed_size: float | None = None) -> tuple[Scene, Path]:
     msh, toml = out_dir / f"{name}.msh", out_dir / f"{name}.toml"
     info = _Labels(names={0: "outside", **{v: n for n, v in labels.items()}},
                    order={v: i for i, v in enumerate(labels.values())},
@@ -560,8 +642,11 @@ def _build_scene(surf: LabelSurfaces, labels: dict[str, int], *, reference: str,
         extra["labels"] = dict(labels)  # the map the other day's label image is read with
     scene = Scene(name=name, subdomains=tuple(subs), boundaries=tuple(bnds),
                   mesh=MeshSpec(file=msh.name), base_dir=out_dir.resolve(), **extra)
-    stats = _mesh(surf, info, materials, {sd.tag: sd.name for sd in subs}, tags, organ_size=organ_size, far_size=far_size,
-                  grading=grading, msh_path=msh, where=where)
+    stats = _mesh(surf, info, materials, {sd.tag: sd.name for sd in subs}, tags,
+                  organ_size=organ_size, far_size=far_size, grading=grading, msh_path=msh,
+                  where=where, fixed_names=frozenset(fixed),
+                  fixed_size=math.sqrt(organ_size * far_size) if fixed_size is None
+                  else fixed_size)
     scene.to_toml(toml)
     log.info("%s: %d tetrahedra, %d nodes in %.1f s → %s", where, sum(stats["cells"].values()),
              stats["nodes"], stats["seconds"], msh)
@@ -592,8 +677,9 @@ def _check_out(out_dir: Path | str, name: str, overwrite: bool) -> Path:
     return out_dir
 
 
-def _check_sizes(organ_size: float, far_size: float) -> None:
-    for key, v in (("organ_size", organ_size), ("far_size", far_size)):
+def _check_sizes(organ_size: float, far_size: float, fixed_size: float | None = None) -> None:
+    for key, v in (("organ_size", organ_size), ("far_size", far_size),
+                   ("fixed_size", organ_size if fixed_size is None else fixed_size)):
         if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
                 or not v > 0:
             raise SceneError(f"{key} = {v!r} must be a finite number > 0 (cm)")
@@ -607,8 +693,8 @@ def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None,
                       force: Sequence[str] | None = None,
                       E: Mapping[str, float] | None = None, nu: float = 0.4,
                       organ_size: float = 0.25, far_size: float = 1.5,
-                      grading: float | None = None, out_dir: Path | str = ".",
-                      name: str = "scene", overwrite: bool = False,
+                      grading: float | None = None, fixed_size: float | None = None,
+                      out_dir: Path | str = ".", name: str = "scene", overwrite: bool = False,
                       smoothing_iterations: int = 20, fixed_labels: Any | None = None,
                       resample: bool = False) -> tuple[Scene, Path]:
     """A conforming tetrahedral scene from a planning-day label image: writes
@@ -633,8 +719,11 @@ def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None,
             :data:`PHANTOM_ROLES`, restricted to the labels of the map.)
         E: Young's modulus per subdomain name (default 10 for the reference, the reference's
             value as the initial guess of the estimated ones). nu: Poisson ratio of all.
-        organ_size: Target edge length (cm) on every surface except the body's.
+        organ_size: Target edge length (cm) on every surface except the body's and the fixed
+            ones.
         far_size: Edge length (cm) far from the organs (the body skin, the bulk of tissue).
+        fixed_size: Edge length (cm) on the fixed boundaries (bone: not in the misfit);
+            default the geometric mean of ``organ_size`` and ``far_size``.
         grading: Distance (cm) from the organ surfaces over which the size grows from
             ``organ_size`` to ``far_size`` (default 4 × far_size).
         out_dir, name: Where the files go.
@@ -664,7 +753,7 @@ def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None,
         for key, given in (("estimate", estimate), ("holes", holes), ("fixed", fixed),
                            ("force", force)))
     _check_roles(labels, reference, estimate, holes)
-    _check_sizes(organ_size, far_size)
+    _check_sizes(organ_size, far_size, fixed_size)
     out_dir = _check_out(out_dir, name, overwrite)
     img, where = read_labels(label_image)
     fixed_img, fixed_where = (None, None) if fixed_labels is None else \
@@ -675,7 +764,7 @@ def scene_from_labels(label_image: Any, labels: Mapping[str, int] | None = None,
     return _build_scene(surf, labels, reference=reference, estimate=list(estimate),
                         holes=list(holes), fixed=list(fixed), force=list(force), E=E, nu=nu,
                         organ_size=organ_size, far_size=far_size, grading=grading,
-                        out_dir=out_dir, name=name, where=where)
+                        fixed_size=fixed_size, out_dir=out_dir, name=name, where=where)
 
 
 # --- closed surfaces, one per organ -----------------------------------------------------------
@@ -831,8 +920,9 @@ def scene_from_surfaces(surface_files: Mapping[str, Path | str | tuple[np.ndarra
                         holes: Sequence[str] = (), fixed: Sequence[str] = (),
                         force: Sequence[str] = (), E: Mapping[str, float] | None = None,
                         nu: float = 0.4, organ_size: float = 0.25, far_size: float = 1.5,
-                        grading: float | None = None, out_dir: Path | str = ".",
-                        name: str = "scene", overwrite: bool = False) -> tuple[Scene, Path]:
+                        grading: float | None = None, fixed_size: float | None = None,
+                        out_dir: Path | str = ".", name: str = "scene",
+                        overwrite: bool = False) -> tuple[Scene, Path]:
     """A conforming scene from closed organ surfaces (STL/PLY/OBJ/VTK, one per organ, or
     (V, F) arrays), cm, world frame; same outputs and roles as :func:`scene_from_labels`.
 
@@ -848,7 +938,7 @@ def scene_from_surfaces(surface_files: Mapping[str, Path | str | tuple[np.ndarra
                          f"name; got surfaces {sorted(surface_files)}")
     labels = {n: i + 1 for i, n in enumerate(surface_files)}
     _check_roles(labels, reference, estimate, holes)
-    _check_sizes(organ_size, far_size)
+    _check_sizes(organ_size, far_size, fixed_size)
     out_dir = _check_out(out_dir, name, overwrite)
     surfs = check_surfaces(surface_files)
     names = list(surfs)
@@ -877,7 +967,8 @@ def scene_from_surfaces(surface_files: Mapping[str, Path | str | tuple[np.ndarra
     return _build_scene(surf, labels, reference=reference, estimate=list(estimate),
                         holes=list(holes), fixed=list(fixed), force=list(force), E=E, nu=nu,
                         organ_size=organ_size, far_size=far_size, grading=grading,
-                        out_dir=out_dir, name=name, where="surfaces", record_labels=False)
+                        fixed_size=fixed_size, out_dir=out_dir, name=name, where="surfaces",
+                        record_labels=False)
 
 
 # --- targets from the other day's labels ------------------------------------------------------

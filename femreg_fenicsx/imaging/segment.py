@@ -16,8 +16,11 @@ The route from a label image (:func:`scene_from_labels`):
 2. The triangles are split by label pair into patches; every patch becomes a gmsh discrete
    surface, ``classifySurfaces`` (angle π: split only at the patch borders, which are
    non-manifold lines, and where a patch is not parametrizable) + ``createGeometry``
-   reparametrize them, and gmsh remeshes them with a size field (``organ_size`` on every
-   surface but the body's, graded to ``far_size`` away from them).
+   reparametrize them, and gmsh remeshes them with a size field (``organ_size`` on the
+   moving surfaces, ``fixed_size`` on the fixed ones, graded to ``far_size`` away from them;
+   the body's surface at ``far_size``). Patches between two voids (a hole against the
+   outside: bone cut by the skin or the image border) are kept through the classification
+   so that the lines where a hole meets the skin split the patches, and are dropped after.
 3. One volume per connected region of a non-hole label, bounded by its patches (the holes'
    patches are the holes' boundaries), meshed by Delaunay (``Mesh.Algorithm3D = 1``:
    deterministic); physical volumes per material, physical surfaces per boundary name.
@@ -383,6 +386,32 @@ def _gmsh_failure(gmsh: Any, err: Exception, surface_pairs: Mapping[int, tuple[i
         f"{' | '.join(s.strip() for s in last)}")
 
 
+def _edges(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(unique sorted edges, their triangle counts)."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    return np.unique(E, axis=0, return_counts=True)
+
+
+def _same_topology(V: np.ndarray, F0: np.ndarray, F1: np.ndarray) -> bool:
+    """Whether the decimated patch F1 is a clean copy of F0's topology: the same border
+    edges and Euler characteristic, every inner edge in two triangles, no repeated or
+    degenerate triangles."""
+    if not len(F1):
+        return False
+    E0, c0 = _edges(F0)
+    E1, c1 = _edges(F1)
+    if np.any(c1 > 2) or len(np.unique(np.sort(F1, axis=1), axis=0)) != len(F1):
+        return False
+    if not np.array_equal(E0[c0 == 1], E1[c1 == 1]):
+        return False
+    chi0 = len(np.unique(F0)) - len(E0) + len(F0)
+    chi1 = len(np.unique(F1)) - len(E1) + len(F1)
+    n = np.cross(V[F1[:, 1]] - V[F1[:, 0]], V[F1[:, 2]] - V[F1[:, 0]])
+    lmax = np.max([np.linalg.norm(V[F1[:, a]] - V[F1[:, b]], axis=1)
+                   for a, b in ((0, 1), (1, 2), (2, 0))], axis=0)
+    return chi0 == chi1 and bool(np.all(np.linalg.norm(n, axis=1) > 1e-3 * lmax**2))
+
+
 def _decimated(V: np.ndarray, F: np.ndarray, pid: np.ndarray, edge: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each patch (triangles of one ``pid``) decimated by VTK's ``vtkDecimatePro`` towards
@@ -427,7 +456,11 @@ def _decimated(V: np.ndarray, F: np.ndarray, pid: np.ndarray, edge: np.ndarray
         out = dec.GetOutput()
         _, Fd = _polydata_arrays(out)
         back = vtk_to_numpy(out.GetPointData().GetArray("ids")).astype(np.int64)
-        Fs.append(back[Fd])
+        Fd = back[Fd]
+        if not _same_topology(V, Fk, Fd):  # e.g. a two-triangle pillow split off
+            log.debug("patch %d: decimation changed its topology, kept as it was", k)
+            Fd = Fk
+        Fs.append(Fd)
         Ps.append(np.full(len(Fd), k))
     F2 = np.concatenate(Fs)
     used = np.unique(F2)
@@ -448,7 +481,7 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
         tags: boundary name → facet tag.
         fixed_names: Boundaries meshed at ``fixed_size`` (default ``organ_size``), not
             ``organ_size``: fixed, not moving surfaces such as bone.
-        decimate: Decimate the input patches towards 0.4 × their target size first.
+        decimate: Decimate the input patches towards 0.25 × their target size first.
 
     Returns:
         Statistics (cells, nodes, facets per boundary, time).
@@ -475,8 +508,8 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
     if decimate:
         t_dec = time.perf_counter()
         n_in = len(F)
-        V, F, pid = _decimated(V, F, pid, np.array([0.4 * size_of(labels.boundary_name(a, b))
-                                                    for a, b in upairs]))
+        V, F, pid = _decimated(V, F, pid, np.array([0.25 * size_of(labels.boundary_name(a, b))
+                                                     for a, b in upairs]))
         log.info("%s: surface decimated from %d to %d triangles in %.1f s", where, n_in,
                  len(F), time.perf_counter() - t_dec)
     with _Gmsh() as gmsh:

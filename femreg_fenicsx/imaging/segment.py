@@ -566,10 +566,8 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
                          ("Mesh.MeshSizeMin", 0.25 * min(organ_size, fixed_size)),
                          ("Mesh.MeshSizeMax", far_size)):
             gmsh.option.setNumber(opt, val)
-        try:
-            mesh.generate(2)
-        except Exception as err:  # noqa: BLE001
-            raise _gmsh_failure(gmsh, err, spairs, labels, surf, where) from None
+        # (no separate generate(2) here: geo.synchronize() below drops a surface mesh, and
+        # generate(3) meshed the surfaces a second time — 35 s CPU on a pelvis-sized image)
         # one volume per non-hole label, bounded by its patches, grouped into shells
         # (connected through their curves; the widest one the outer shell)
         volumes: dict[int, int] = {}

@@ -618,8 +618,11 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
                                             for t in mesh.getElements(2, s)[1]))
         stats["nodes"] = int(len(mesh.getNodes()[0]))
         msh_path.parent.mkdir(parents=True, exist_ok=True)
-        gmsh.option.setNumber("Mesh.MshFileVersion", 4.1)
-        gmsh.option.setNumber("Mesh.Binary", 1)  # 3x smaller and faster (gmsh opens it)
+        # MSH 2.2: 4.1 adds the reparametrized discrete surfaces' parametrizations (30 of the
+        # 39 MB of a pelvis-sized scene of 161k tetrahedra; its load took 15 s), and gmsh
+        # 4.8 cannot write them as 4.0; binary: smaller and faster (gmsh opens it)
+        gmsh.option.setNumber("Mesh.MshFileVersion", 2.2)
+        gmsh.option.setNumber("Mesh.Binary", 1)
         gmsh.option.setNumber("Mesh.SaveAll", 0)
         gmsh.write(str(msh_path))
     stats["seconds"] = time.perf_counter() - t0

@@ -22,6 +22,8 @@ scene.
 
 import femreg_fenicsx  # noqa: F401, I001
 
+import dataclasses
+
 from mpi4py import MPI
 
 import numpy as np
@@ -174,6 +176,8 @@ def test_scene_file_and_roles(built):
     assert scene == written.replace(base_dir=scene.base_dir)
     assert {s.name: s.tag for s in scene.subdomains} == {"soft": 1, "lesion": 2}
     assert scene.reference.name == "soft"
+    if "labels" in {f.name for f in dataclasses.fields(Scene)}:  # the map, for the other day
+        assert dict(scene.labels) == LABELS_A
     roles = {b.name: (b.role, b.moving) for b in scene.boundaries}
     assert roles == {"lesion": ("free", True), "sac": ("free", True),
                      "sac_cavity": ("force", True), "bone": ("fixed", False),

@@ -409,7 +409,7 @@ def _same_topology(V: np.ndarray, F0: np.ndarray, F1: np.ndarray) -> bool:
     n = np.cross(V[F1[:, 1]] - V[F1[:, 0]], V[F1[:, 2]] - V[F1[:, 0]])
     lmax = np.max([np.linalg.norm(V[F1[:, a]] - V[F1[:, b]], axis=1)
                    for a, b in ((0, 1), (1, 2), (2, 0))], axis=0)
-    return chi0 == chi1 and bool(np.all(np.linalg.norm(n, axis=1) > 1e-3 * lmax**2))
+    return chi0 == chi1 and bool(np.all(np.linalg.norm(n, axis=1) > 1e-8 * lmax**2))
 
 
 def _decimated(V: np.ndarray, F: np.ndarray, pid: np.ndarray, edge: np.ndarray
@@ -434,7 +434,7 @@ def _decimated(V: np.ndarray, F: np.ndarray, pid: np.ndarray, edge: np.ndarray
             continue
         Ek = np.concatenate([Fk[:, [0, 1]], Fk[:, [1, 2]], Fk[:, [2, 0]]])
         now = float(np.linalg.norm(V[Ek[:, 0]] - V[Ek[:, 1]], axis=1).mean())
-        keep = (now / edge[k]) ** 2  # triangle count ∝ 1 / edge²
+        keep = (now / edge[k]) ** 2 if edge[k] > 0 else 1.0  # triangle count ∝ 1 / edge²
         if keep > 0.7 or len(Fk) < 200:
             Fs.append(Fk)
             Ps.append(np.full(len(Fk), k))
@@ -471,7 +471,7 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
           subdomain_names: Mapping[int, str], tags: Mapping[str, int], *, organ_size: float,
           far_size: float, grading: float | None, msh_path: Path, where: str,
           fixed_names: frozenset[str] = frozenset(), fixed_size: float | None = None,
-          decimate: bool = False) -> dict[str, Any]:
+          decimate: bool = True) -> dict[str, Any]:
     """Conforming tetrahedra of the label regions bounded by ``surf`` (current gmsh model),
     written to ``msh_path``.
 
@@ -481,7 +481,12 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
         tags: boundary name → facet tag.
         fixed_names: Boundaries meshed at ``fixed_size`` (default ``organ_size``), not
             ``organ_size``: fixed, not moving surfaces such as bone.
-        decimate: Decimate the input patches towards 0.25 × their target size first.
+        decimate: Decimate the body's surface patches (the skin, remeshed at ``far_size``)
+            towards 0.25 × ``far_size`` first: on a pelvis-sized image at 0.1 × 0.1 × 0.3 cm
+            they are 391k of the 541k surface-net triangles, and gmsh's classification and
+            reparametrization took 38 + 36 s CPU with them, 13 + 4 s without. The organs'
+            and holes' patches are not decimated (a decimated bone patch made a two-triangle
+            closed piece that gmsh split forever).
 
     Returns:
         Statistics (cells, nodes, facets per boundary, time).
@@ -508,8 +513,9 @@ def _mesh(surf: LabelSurfaces, labels: _Labels, materials: Mapping[int, int],
     if decimate:
         t_dec = time.perf_counter()
         n_in = len(F)
-        V, F, pid = _decimated(V, F, pid, np.array([0.25 * size_of(labels.boundary_name(a, b))
-                                                     for a, b in upairs]))
+        V, F, pid = _decimated(V, F, pid, np.array(
+            [0.25 * far_size if labels.boundary_name(a, b) == BODY
+             and not (labels.is_void(a) and labels.is_void(b)) else 0.0 for a, b in upairs]))
         log.info("%s: surface decimated from %d to %d triangles in %.1f s", where, n_in,
                  len(F), time.perf_counter() - t_dec)
     with _Gmsh() as gmsh:

@@ -326,6 +326,37 @@ def test_targets_from_labels(name, tmp_path):
         assert str(path) in t.source and organ in t.source
 
 
+def test_hollow_organ_with_a_broken_wall(tmp_path):
+    """A hollow organ's wall broken at the voxel size (one 0.3 cm slice of the wall missing
+    all round: the wall in two pieces, the cavity open to the tissue there; what a thin wall
+    looks like on thick slices) is one organ with its contents: accepted, and its target is
+    the outer surface of wall ∪ cavity (the cavity does not leak out through the gap)."""
+    from scipy import ndimage
+
+    k = case_a()
+    center, R = k.spheres["sac"]
+    a = k.a.copy()
+    wall = a == LABELS_A["sac"]
+    a[wall & (np.abs(k.X[..., 2] - center[2] - 0.2) < 0.16)] = LABELS_A["soft"]
+    assert ndimage.label(a == LABELS_A["sac"], np.ones((3, 3, 3)))[1] == 2
+    assert sg.enclosed_labels(a, LABELS_A)["sac"] == ["sac_cavity"]
+    path = imio.write_image(k.image(a), tmp_path / "broken.nii.gz")
+    sg.check_segmentations(path, None, LABELS_A)
+    t = sg.targets_from_labels(path, LABELS_A, ["sac"], target_size=0.15)["sac"]
+    r = np.linalg.norm(t.vertices - center, axis=1)
+    dz = t.vertices[:, 2] - center[2] - 0.2
+    inner = r < 0.5 * (0.5 + R)  # nearer the cavity's surface than the wall's outside
+    assert inner.any(), "the gap shows as a groove"
+    assert np.all(np.abs(dz[inner]) < 0.16 + k.h[2]), \
+        "the cavity's surface away from the gap is part of the sac's target"
+    # a label really in two pieces (a blob away from the organ) is still refused
+    b = a.copy()
+    b[np.linalg.norm(k.X - (center + [0.0, 0.0, 1.6]), axis=-1) < 0.25] = LABELS_A["sac"]
+    with pytest.raises(SegmentationError, match="'sac'.*2 pieces"):
+        sg.check_segmentations(imio.write_image(k.image(b), tmp_path / "two.nii.gz"), None,
+                               LABELS_A)
+
+
 @pytest.mark.parametrize("name", ["A", "B"])
 def test_distance_map_from_labels(name):
     k = case_a(SHIFT_A, SCALE_A) if name == "A" else case_b(SHIFT_B)

@@ -57,7 +57,8 @@ from femreg_fenicsx.exceptions import SceneError, SegmentationError, TargetError
 from femreg_fenicsx.misfit import DistanceMap, TargetSurface, self_intersections
 from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
 
-__all__ = ["DEFAULT_LABELS", "EXPECTED_EXTENTS", "LabelSurfaces", "PHANTOM_ROLES", "check_segmentations", "check_surfaces",
+__all__ = ["DEFAULT_LABELS", "EXPECTED_EXTENTS", "LabelSurfaces", "PHANTOM_ROLES", "check_segmentations",
+           "check_surfaces", "enclosed_labels",
            "distance_map_from_labels", "label_surfaces", "read_labels", "scene_from_labels",
            "scene_from_surfaces", "targets_from_labels"]
 
@@ -1013,8 +1014,59 @@ def scene_from_surfaces(surface_files: Mapping[str, Path | str | tuple[np.ndarra
 
 # --- targets from the other day's labels ------------------------------------------------------
 
+#: A label whose outer voxel shell is at least this fraction another label's voxels is that
+#: label's contents (a cavity: urine in the bladder wall, gas in the rectal wall).
+ENCLOSED_FRACTION = 0.7
+
+
+def enclosed_labels(a: np.ndarray, labels: Mapping[str, int]) -> dict[str, list[str]]:
+    """Per label, the labels it encloses (transitively): label H is enclosed by L when at
+    least :data:`ENCLOSED_FRACTION` of the voxels just outside H (its 26-neighbour shell) are
+    L's. A hollow organ's segmentation is a wall around its contents; at the voxel size a
+    thin wall can be broken in places (a fuller bladder thins its wall below a 0.3 cm slice),
+    so the organ is wall ∪ contents, not the wall alone."""
+    from scipy import ndimage  # noqa: PLC0415
+
+    names = {v: n for n, v in labels.items()}
+    direct: dict[str, list[str]] = {n: [] for n in labels}
+    ball = np.ones((3, 3, 3), dtype=bool)
+    for h, vh in labels.items():
+        mask = a == vh
+        if not mask.any():
+            continue
+        idx = np.argwhere(mask)
+        lo, hi = np.maximum(idx.min(axis=0) - 1, 0), idx.max(axis=0) + 2
+        sub = tuple(slice(int(x), int(y)) for x, y in zip(lo, hi, strict=True))
+        m = mask[sub]
+        shell = ndimage.binary_dilation(m, ball) & ~m
+        vals, counts = np.unique(a[sub][shell], return_counts=True)
+        if not len(vals):
+            continue
+        k = int(np.argmax(counts))
+        if vals[k] != 0 and vals[k] in names and counts[k] >= ENCLOSED_FRACTION * counts.sum():
+            direct[names[int(vals[k])]].append(h)
+    out: dict[str, list[str]] = {}
+    for n in labels:
+        seen, todo = [], list(direct[n])
+        while todo:
+            h = todo.pop()
+            if h not in seen and h != n:
+                seen.append(h)
+                todo.extend(direct[h])
+        out[n] = seen
+    return out
+
+
+def _organ_mask(a: np.ndarray, labels: Mapping[str, int], name: str,
+                enclosed: Mapping[str, Sequence[str]] | None = None) -> np.ndarray:
+    """The voxels of label ``name`` and of the labels it encloses (:func:`enclosed_labels`)."""
+    enclosed = enclosed_labels(a, labels) if enclosed is None else enclosed
+    return np.isin(a, [labels[name], *(labels[h] for h in enclosed.get(name, ()))])
+
+
 def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str) -> np.ndarray:
-    """fill_holes(mask of ``name``); ``"body"``: fill_holes(every non-zero label)."""
+    """fill_holes(mask of ``name`` ∪ the labels it encloses); ``"body"``: fill_holes(every
+    non-zero label)."""
     from scipy import ndimage  # noqa: PLC0415
 
     if name == BODY:
@@ -1023,6 +1075,8 @@ def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str
         if name not in labels:
             raise SegmentationError(f"{where}: no label {name!r} in the label map {sorted(labels)}")
         mask = a == labels[name]
+        if mask.any():
+            mask = _organ_mask(a, labels, name)
     if not mask.any():
         raise SegmentationError(f"{where}: label {name!r} (value {labels.get(name, 'any')}) is "
                                 "empty")
@@ -1265,6 +1319,7 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
                                     f"{labels} (0 is outside)")
         A = D * spacing[None, :]
         ext: dict[str, float] = {}
+        enclosed = enclosed_labels(a, labels)
         for name, v in labels.items():
             if only is not None and name not in only:
                 continue
@@ -1272,14 +1327,16 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
             if v not in present:
                 raise SegmentationError(f"{where}: label {name!r} (value {v}) is missing or "
                                         f"empty ({day} day)")
-            _, n_pieces = ndimage.label(mask, structure=np.ones((3, 3, 3), dtype=bool))
+            # a hollow organ is one piece with its contents (a thin wall may be broken at
+            # the voxel size); the pieces are counted on the label's own voxels
+            organ = _organ_mask(a, labels, name, enclosed) if enclosed[name] else mask
+            pieces, n_pieces = ndimage.label(organ, structure=np.ones((3, 3, 3), dtype=bool))
             if n_pieces != 1:
-                sizes = np.sort(ndimage.sum_labels(mask, ndimage.label(
-                    mask, structure=np.ones((3, 3, 3), dtype=bool))[0],
-                    range(1, n_pieces + 1)))[::-1]
-                raise SegmentationError(f"{where}: label {name!r} (value {v}) is in {n_pieces} "
-                                        f"pieces of {sizes[:5].astype(int).tolist()} voxels; "
-                                        "expected one connected piece (26-connectivity)")
+                sizes = np.sort(ndimage.sum_labels(mask, pieces, range(1, n_pieces + 1)))[::-1]
+                with_ = f" with {enclosed[name]}" if enclosed[name] else ""
+                raise SegmentationError(f"{where}: label {name!r} (value {v}){with_} is in "
+                                        f"{n_pieces} pieces of {sizes[:5].astype(int).tolist()} "
+                                        "voxels; expected one connected piece (26-connectivity)")
             idx = np.argwhere(mask)
             lo, hi = idx.min(axis=0), idx.max(axis=0) + 1
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])

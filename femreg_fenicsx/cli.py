@@ -7,6 +7,11 @@ Commands:
   femreg demo -o DIR                  two-sphere forward solves against the analytic solution
   femreg estimate SCENE.toml -o DIR   estimate E and forces (targets from files or synthetic)
   femreg table1 -o DIR                the paper's Table 1 (two spheres), ours beside theirs
+  femreg scene-from-labels LABELS.nii.gz -o SCENE.toml
+                                      a conforming scene (mesh + TOML) from a label image
+  femreg phantom -o DIR               the pelvis phantom's two days as label/CT images
+  femreg phantom-case -o DIR          the paper's clinical case on the phantom: labels in,
+                                      registration, Demons and B-spline, report out
 """
 
 from __future__ import annotations
@@ -271,7 +276,11 @@ def _options(args: argparse.Namespace) -> Any:
 def _noise_fraction(args: argparse.Namespace) -> float:
     if args.noise_fraction is not None:
         return args.noise_fraction
-    return 0.1 if getattr(args, "noise", 0.0) > 0 else 0.0  # table1 --noise: on
+    # on for noisy targets: table1 --noise, and targets from label images (voxel-sized
+    # segmentation error: a step far below what the residuals leave changes nothing)
+    noisy = (getattr(args, "noise", 0.0) > 0 or getattr(args, "target_labels", None)
+             or args.command == "phantom-case")
+    return 0.1 if noisy else 0.0
 
 
 def _check_denoise(args: argparse.Namespace) -> None:
@@ -350,11 +359,21 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     smooth = _smooth_levels(args)
     files = _pairs(args.target, "--target")
     true_E = {k: _finite_value(v, f"--true-E {k}") for k, v in _pairs(args.true_E, "--true-E").items()}
-    if files and args.synthetic_inward is not None:
-        raise FemregError("give either --target files or --synthetic-inward, not both")
-    if not files and args.synthetic_inward is None:
-        raise FemregError("no targets: give --target NAME=FILE for each moving surface, or "
+    given = [w for w, v in (("--target files", files), ("--synthetic-inward",
+                                                        args.synthetic_inward is not None),
+                            ("--target-labels", args.target_labels)) if v]
+    if len(given) > 1:
+        raise FemregError(f"give one kind of targets, got {' and '.join(given)}")
+    if not given:
+        raise FemregError("no targets: give --target NAME=FILE for each moving surface, "
+                          "--target-labels FILE (the other day's label image), or "
                           "--synthetic-inward D (with --true-E NAME=VALUE)")
+    labels = _label_map(args, scene)
+    images = _read_estimate_images(args, labels)
+    organ = args.overlay_organ or next((sd.name for sd in scene.free_subdomains), None)
+    if args.overlay_organ and args.overlay_organ not in labels:
+        raise FemregError(f"--overlay-organ {args.overlay_organ!r}: not a label of the map "
+                          f"{sorted(labels)}")
     if args.resume and args.overwrite:
         raise FemregError("give at most one of --resume and --overwrite")
     out = _check_outdir(args.output, resume=args.resume, overwrite=args.overwrite)
@@ -367,6 +386,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
                                   if state.exists() else f"--resume: no checkpoint {str(state)!r}")
     targets = {name: TargetSurface.from_file(path, name).denoised(args.denoise_targets)
                .smoothed(smooth) for name, path in files.items()}
+    if args.target_labels:
+        targets = _label_targets(args, scene, labels, smooth)
     md = meshmod.for_scene(scene, comm)
     if args.synthetic_inward is not None:
         scene.with_E(true_E)  # validates the names
@@ -390,9 +411,15 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             res.discretization_check = discretization_check(rf, res.x, element=element,
                                                             options=opts)
             res.warnings.extend(discretization_warnings(res.discretization_check))
+        products = {}
+        if images:
+            from femreg_fenicsx.clinical import image_products  # noqa: PLC0415
+
+            _say("images: the displacement on the image grid, the warped image, overlays ...")
+            products = image_products(out, rf, res.x, labels=labels, organ=organ, **images)
         write_estimation(out, res, rf, extra={
-            "options": dataclasses.asdict(opts),
-            "targets": {name: t.source for name, t in targets.items()}})
+            "options": dataclasses.asdict(opts), "images": products,
+            "targets": {name: getattr(t, "source", type(t).__name__) for name, t in targets.items()}})
     _say(f"{res.reason} after {res.iterations} iterations: Φ = {res.phi:.4e}, RMS surface "
          f"distance {res.rms_error:.4e}")
     _say(_surface_table(rf, res))
@@ -412,7 +439,13 @@ def cmd_estimate(args: argparse.Namespace) -> int:
              + " (about the discretization error of the E above)")
     elif chk:
         _say(f"  discretization check skipped: {chk['skipped']}")
-    _say(f"wrote {out / 'result.json'}, displacement.xdmf, convergence.png, history.jsonl")
+    _say(f"wrote {out / 'result.json'}, displacement.xdmf, convergence.png, history.jsonl"
+         + "".join(f", {Path(products[k]).name}" for k in ("displacement_field", "warped",
+                                                            "fig8") if k in products))
+    lm = products.get("landmarks")
+    if lm and "errors" in lm:
+        _say("  landmark errors (cm): " + ", ".join(f"{n} {e:.3f}" for n, e in
+                                                 zip(lm["names"], lm["errors"], strict=True)))
     if res.warnings:
         for w in res.warnings:
             _say(f"femreg: WARNING: {w}")
@@ -420,6 +453,164 @@ def cmd_estimate(args: argparse.Namespace) -> int:
              "exit status 3")
         return 3
     return 0
+
+
+def _label_map(args: argparse.Namespace, scene: Any) -> dict[str, int]:
+    """--labels NAME=VALUE (comma separated or repeated), else the scene's [labels]."""
+    return _parse_labels(args.labels) or dict(scene.labels)
+
+
+def _parse_labels(given: list[str] | None) -> dict[str, int]:
+    items = [t for item in (given or []) for t in item.split(",") if t.strip()]
+    out: dict[str, int] = {}
+    for k, v in _pairs(items, "--labels").items():
+        try:
+            out[k] = int(v)
+        except ValueError:
+            raise FemregError(f"--labels {k}={v}: expected an integer label value") from None
+        if out[k] <= 0:
+            raise FemregError(f"--labels {k}={v}: expected a positive label value (0 is the "
+                              "background)")
+    if len(set(out.values())) != len(out):
+        raise FemregError(f"--labels: a value is given to more than one name: {out}")
+    return out
+
+
+def _read_estimate_images(args: argparse.Namespace, labels: dict[str, int]) -> dict[str, Any]:
+    """The image inputs of estimate, read and checked on rank 0 before anything is written
+    (the other ranks get an empty dict: the images are only used on rank 0). Collective."""
+    from femreg_fenicsx.clinical import read_landmarks  # noqa: PLC0415
+
+    paths = {"moving_image": args.moving_image, "fixed_image": args.fixed_image,
+             "moving_labels": args.moving_labels, "fixed_labels": args.target_labels}
+    if not any(paths[k] for k in ("moving_image", "fixed_image", "moving_labels")) \
+            and not args.landmarks:
+        return {}
+    if args.fixed_image and not args.moving_image:
+        raise FemregError("--fixed-image needs --moving-image (the image to warp)")
+    if (args.moving_labels or args.target_labels) and args.moving_image and not labels:
+        raise FemregError("label images need a label map: --labels NAME=VALUE,... (or a scene "
+                          "made by scene-from-labels, which records it)")
+    out: dict[str, Any] = {}
+    comm = MPI.COMM_WORLD
+    with collective(comm, "reading the images"):
+        if args.landmarks:
+            out["landmarks"] = read_landmarks(args.landmarks)
+        if comm.rank == 0 and any(paths.values()):
+            from femreg_fenicsx.imaging import io  # noqa: PLC0415
+
+            imgs = {k: io.read_image(p) for k, p in paths.items() if p}
+            ref_key = "moving_image" if "moving_image" in imgs else "moving_labels"
+            if ref_key in imgs:
+                for k, img in imgs.items():
+                    if k != ref_key:
+                        io.check_same_grid(imgs[ref_key], img, (f"--{ref_key.replace('_', '-')}"
+                                                                f" {paths[ref_key]}",
+                                                                f"{k} {paths[k]}"))
+            out.update(imgs)
+    if comm.rank != 0:
+        out = {k: v for k, v in out.items() if k == "landmarks"}
+        out.update({k: None for k in paths})
+    return out
+
+
+def _label_targets(args: argparse.Namespace, scene: Any, labels: dict[str, int],
+                   smooth: int) -> dict[str, Any]:
+    """Targets of the moving surfaces from the other day's label image. Collective."""
+    from femreg_fenicsx.collective import on_rank0  # noqa: PLC0415
+    from femreg_fenicsx.imaging import segment  # noqa: PLC0415
+
+    if not labels:
+        raise FemregError("--target-labels needs a label map: --labels NAME=VALUE,... (or a "
+                          "scene made by scene-from-labels, which records it)")
+    names = [b.name for b in scene.moving_boundaries]
+
+    def make() -> dict[str, Any]:
+        if args.target_from == "distance-map":
+            return {n: segment.distance_map_from_labels(args.target_labels, labels, n)
+                    for n in names}
+        return segment.targets_from_labels(args.target_labels, labels, names)
+
+    targets = on_rank0(MPI.COMM_WORLD, f"targets from {args.target_labels!r}", make)
+    if args.target_from == "distance-map":
+        return targets
+    return {n: t.denoised(args.denoise_targets).smoothed(smooth) for n, t in targets.items()}
+
+
+def cmd_scene_from_labels(args: argparse.Namespace) -> int:
+    from femreg_fenicsx.collective import on_rank0  # noqa: PLC0415
+    from femreg_fenicsx.imaging import segment  # noqa: PLC0415
+
+    target = Path(args.output)
+    if target.suffix != ".toml":
+        raise FemregError(f"-o {str(target)!r}: expected a scene file name ending in .toml")
+    labels = _parse_labels(args.labels) or dict(segment.DEFAULT_LABELS)
+    E = {k: _finite_value(v, f"--E {k}") for k, v in _pairs(args.E, "--E").items()}
+    roles = {k: (None if getattr(args, k) is None else
+                 [t.strip() for item in getattr(args, k) for t in item.split(",") if t.strip()])
+             for k in ("estimate", "holes", "fixed", "force")}
+
+    def make() -> str:
+        scene, msh = segment.scene_from_labels(
+            args.labels_image, labels, reference=args.reference, nu=args.nu, E=E,
+            organ_size=args.organ_size, far_size=args.far_size, out_dir=target.parent,
+            name=target.stem, overwrite=args.overwrite, **roles)
+        scene = scene.replace(labels=labels)
+        scene.to_toml(target)
+        return f"{scene.name}: {len(scene.subdomains)} subdomains, boundaries " + ", ".join(
+            f"{b.name} ({b.role}{', moving' if b.moving else ''})" for b in scene.boundaries) \
+            + f"; wrote {target} and {msh}"
+
+    if not args.labels:
+        _say(f"labels: the phantom's {segment.DEFAULT_LABELS} (give --labels NAME=VALUE,... "
+             "for your own)")
+    _say(on_rank0(MPI.COMM_WORLD, f"meshing {args.labels_image!r}", make))
+    return 0
+
+
+def cmd_phantom(args: argparse.Namespace) -> int:
+    from femreg_fenicsx.clinical import make_phantom_case  # noqa: PLC0415
+
+    case = make_phantom_case(args.output, patient=args.patient,
+                             mesh_params=_mesh_params(args), spacing=args.spacing,
+                             noise_sd=args.noise_sd, seed=args.seed, overwrite=args.overwrite)
+    _say(f"wrote the phantom case ({case.truth['patient']}, true prostate E ratio "
+         f"{case.truth['E_ratio']['prostate']:g}) to {case.directory}: "
+         + ", ".join(p.name for p in case.files.values()))
+    return 0
+
+
+def _mesh_params(args: argparse.Namespace) -> dict[str, float]:
+    params = {}
+    if args.phantom_organ_size is not None:
+        params["organ_size"] = args.phantom_organ_size
+    if args.phantom_far_size is not None:
+        params["far_size"] = args.phantom_far_size
+    return params
+
+
+def cmd_phantom_case(args: argparse.Namespace) -> int:
+    from femreg_fenicsx.clinical import PhantomCase, Timer, make_phantom_case, run_phantom_case  # noqa: PLC0415
+
+    out = Path(args.output)
+    comm = MPI.COMM_WORLD
+    opts = _options(args)
+    if args.case:
+        case = PhantomCase.open(args.case)
+    else:
+        _say(f"making the phantom case ({args.patient}) in {out / 'case'} ...")
+        case = make_phantom_case(out / "case", patient=args.patient,
+                                 mesh_params=_mesh_params(args), spacing=args.spacing,
+                                 noise_sd=args.noise_sd, seed=args.seed,
+                                 overwrite=args.overwrite)
+    timer = Timer(comm)
+    report = run_phantom_case(case.directory, out / "registration", comm=comm, options=opts,
+                              organ_size=args.organ_size, far_size=args.far_size,
+                              competitors=not args.no_competitors, quick=args.quick,
+                              overwrite=args.overwrite, timer=timer)
+    _say(f"wrote {out / 'registration' / 'report.md'} (labels in → report out: "
+         f"{report['total_seconds']:.0f} s)")
+    return 0 if report["trusted"] else 3
 
 
 def _surface_table(rf: Any, res: Any) -> str:
@@ -557,7 +748,7 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--noise-fraction", type=_finite, default=None, metavar="K",
                    help="for noisy targets: stop once the remaining steps are below K times "
                         "the uncertainty the residuals leave (e.g. 0.1; default 0, and 0.1 for "
-                        "table1 --noise)")
+                        "table1 --noise, estimate --target-labels and phantom-case)")
     p.add_argument("--denoise-targets", type=_finite, default=0.0, metavar="RADIUS",
                    help="denoise targets by local quadric fits over this radius (a length; "
                         "about 1.5x the mesh size) before any PN smoothing")
@@ -620,9 +811,89 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--smooth-targets", type=int, default=None, metavar="LEVELS",
                    help="refine targets onto PN-triangle patches, removing their facet bias "
                         "(default 2 with --denoise-targets, else 0)")
+    e.add_argument("--target-labels", metavar="FILE",
+                   help="the other (fixed) day's label image: the targets of the moving "
+                        "surfaces are its label boundaries (label map from --labels or the "
+                        "scene's [labels])")
+    e.add_argument("--target-from", default="surfaces", choices=["surfaces", "distance-map"],
+                   help="with --target-labels: the label boundaries as triangle surfaces "
+                        "(marching cubes, smoothed; default) or as the paper's vector distance "
+                        "maps on the voxel grid (SciPy's distance transform)")
+    e.add_argument("--labels", action="append", metavar="NAME=VALUE,...",
+                   help="label value of each named region of the label images (default: the "
+                        "scene's [labels], written by scene-from-labels)")
+    e.add_argument("--moving-image", metavar="FILE",
+                   help="the moving (planning) day's image: warped into the fixed frame "
+                        "(warped.nii.gz) with the estimated displacement")
+    e.add_argument("--fixed-image", metavar="FILE", help="the fixed day's image (checked to "
+                   "be on the moving image's grid)")
+    e.add_argument("--moving-labels", metavar="FILE",
+                   help="the moving day's label image (with --target-labels: fig8.png overlays)")
+    e.add_argument("--overlay-organ", metavar="NAME",
+                   help="the label shown in blue on fig8.png (default: the first estimated "
+                        "subdomain)")
+    e.add_argument("--landmarks", metavar="FILE",
+                   help="landmarks (JSON or CSV, cm): their mapped positions and, where the "
+                        "file gives treatment-day positions, the errors")
     _add_estimate_options(e)
     _add_overwrite(e)
     e.set_defaults(func=cmd_estimate)
+
+    sl = sub.add_parser("scene-from-labels",
+                        help="a conforming tetrahedral scene (mesh + TOML) from a label image")
+    sl.add_argument("labels_image", help="label image (NIfTI/NRRD/MetaImage; mm on disk)")
+    sl.add_argument("-o", "--output", required=True, help="scene TOML to write (the .msh "
+                    "goes beside it)")
+    sl.add_argument("--labels", action="append", metavar="NAME=VALUE,...",
+                    help="label value of each region (default: the phantom's)")
+    sl.add_argument("--reference", default="tissue", help="the reference material's label")
+    sl.add_argument("--estimate", action="append", metavar="NAME,...",
+                    help="labels with their own E (estimated)")
+    sl.add_argument("--holes", action="append", metavar="NAME,...",
+                    help="labels that are holes (cavities, bone): their surfaces are boundaries")
+    sl.add_argument("--fixed", action="append", metavar="NAME,...", help="fixed boundaries")
+    sl.add_argument("--force", action="append", metavar="NAME,...", help="force boundaries")
+    sl.add_argument("--nu", type=_finite, default=0.4, help="Poisson ratio (default 0.4)")
+    sl.add_argument("--E", action="append", metavar="NAME=VALUE",
+                    help="E of the reference (default 10) or initial E of an estimated label "
+                         "(default the reference's)")
+    sl.add_argument("--organ-size", type=_finite, default=0.25,
+                    help="edge length on the organ surfaces, cm (default 0.25)")
+    sl.add_argument("--far-size", type=_finite, default=1.5,
+                    help="edge length far from the organs, cm (default 1.5)")
+    _add_overwrite(sl)
+    sl.set_defaults(func=cmd_scene_from_labels)
+
+    for name, helptext in (("phantom", "the pelvis phantom's two days as label and CT images"),
+                           ("phantom-case", "the clinical case on the phantom, labels in → "
+                                            "report out, with Demons and B-spline")):
+        ph = sub.add_parser(name, help=helptext)
+        ph.add_argument("-o", "--output", required=True, help="output directory")
+        ph.add_argument("--patient", default="patient1",
+                        help="patient1 (true prostate E ratio 12) or patient2 (35)")
+        ph.add_argument("--spacing", type=_finite, nargs=3, default=[0.1, 0.1, 0.3],
+                        metavar=("DX", "DY", "DZ"), help="voxel size, cm (default the paper's)")
+        ph.add_argument("--noise-sd", type=_finite, default=20.0, help="CT noise, HU")
+        ph.add_argument("--seed", type=int, default=0)
+        ph.add_argument("--phantom-organ-size", type=_finite, default=None,
+                        help="the phantom mesh's edge length on organ surfaces, cm")
+        ph.add_argument("--phantom-far-size", type=_finite, default=None,
+                        help="the phantom mesh's edge length far from the organs, cm")
+        _add_overwrite(ph)
+        if name == "phantom":
+            ph.set_defaults(func=cmd_phantom)
+            continue
+        ph.add_argument("--case", help="an existing phantom case directory (default: make one "
+                        "in DIR/case)")
+        ph.add_argument("--organ-size", type=_finite, default=0.25,
+                        help="edge length of the registration mesh on organ surfaces, cm")
+        ph.add_argument("--far-size", type=_finite, default=1.5,
+                        help="edge length of the registration mesh far from organs, cm")
+        ph.add_argument("--no-competitors", action="store_true", help="skip Demons/B-spline")
+        ph.add_argument("--quick", action="store_true",
+                        help="short competitor settings (tests)")
+        _add_estimate_options(ph)
+        ph.set_defaults(func=cmd_phantom_case)
 
     t = sub.add_parser("table1", help="the paper's Table 1 on the two-sphere scene")
     t.add_argument("-o", "--output", default="out/table1")

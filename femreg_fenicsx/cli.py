@@ -9,6 +9,8 @@ Commands:
   femreg table1 -o DIR                the paper's Table 1 (two spheres), ours beside theirs
   femreg scene-from-labels LABELS.nii.gz -o SCENE.toml
                                       a conforming scene (mesh + TOML) from a label image
+  femreg scene-from-surfaces NAME=FILE... -o SCENE.toml
+                                      the same from one closed surface per organ
   femreg phantom -o DIR               the pelvis phantom's two days as label/CT images
   femreg phantom-case -o DIR          the paper's clinical case on the phantom: labels in,
                                       registration, Demons and B-spline, report out
@@ -526,10 +528,20 @@ def _label_targets(args: argparse.Namespace, scene: Any, labels: dict[str, int],
     names = [b.name for b in scene.moving_boundaries]
 
     def make() -> dict[str, Any]:
+        enclosed = None
+        if args.moving_labels:  # hollow organs' contents from the moving day (its walls)
+            from femreg_fenicsx.imaging import io  # noqa: PLC0415
+
+            moving = io.read_image(args.moving_labels)
+            segment.check_segmentations(moving, args.target_labels, labels,
+                                        moving_name=args.moving_labels,
+                                        fixed_name=args.target_labels)
+            enclosed = segment.enclosed_labels(io.array_xyz(moving), labels)
         if args.target_from == "distance-map":
-            return {n: segment.distance_map_from_labels(args.target_labels, labels, n)
-                    for n in names}
-        return segment.targets_from_labels(args.target_labels, labels, names)
+            return {n: segment.distance_map_from_labels(args.target_labels, labels, n,
+                                                        enclosed=enclosed) for n in names}
+        return segment.targets_from_labels(args.target_labels, labels, names,
+                                           enclosed=enclosed)
 
     targets = on_rank0(MPI.COMM_WORLD, f"targets from {args.target_labels!r}", make)
     if args.target_from == "distance-map":
@@ -565,6 +577,34 @@ def cmd_scene_from_labels(args: argparse.Namespace) -> int:
         _say(f"labels: the phantom's {segment.DEFAULT_LABELS} (give --labels NAME=VALUE,... "
              "for your own)")
     _say(on_rank0(MPI.COMM_WORLD, f"meshing {args.labels_image!r}", make))
+    return 0
+
+
+def cmd_scene_from_surfaces(args: argparse.Namespace) -> int:
+    from femreg_fenicsx.collective import on_rank0  # noqa: PLC0415
+    from femreg_fenicsx.imaging import segment  # noqa: PLC0415
+
+    target = Path(args.output)
+    if target.suffix != ".toml":
+        raise FemregError(f"-o {str(target)!r}: expected a scene file name ending in .toml")
+    files = _pairs(args.surface, "surface")
+    if not files:
+        raise FemregError("give one closed surface per organ: NAME=FILE (STL/PLY/OBJ/VTK, cm), "
+                          "the body's outer surface under the reference's name")
+    E = {k: _finite_value(v, f"--E {k}") for k, v in _pairs(args.E, "--E").items()}
+    roles = {k: [t.strip() for item in (getattr(args, k) or []) for t in item.split(",")
+                 if t.strip()] for k in ("estimate", "holes", "fixed", "force")}
+
+    def make() -> str:
+        scene, msh = segment.scene_from_surfaces(
+            files, reference=args.reference, nu=args.nu, E=E, organ_size=args.organ_size,
+            far_size=args.far_size, out_dir=target.parent, name=target.stem,
+            overwrite=args.overwrite, **roles)
+        return f"{scene.name}: {len(scene.subdomains)} subdomains, boundaries " + ", ".join(
+            f"{b.name} ({b.role}{', moving' if b.moving else ''})" for b in scene.boundaries) \
+            + f"; wrote {target} and {msh}"
+
+    _say(on_rank0(MPI.COMM_WORLD, "meshing the surfaces", make))
     return 0
 
 
@@ -863,6 +903,25 @@ def build_parser() -> argparse.ArgumentParser:
                     help="edge length far from the organs, cm (default 1.5)")
     _add_overwrite(sl)
     sl.set_defaults(func=cmd_scene_from_labels)
+
+    ss = sub.add_parser("scene-from-surfaces",
+                        help="a conforming tetrahedral scene from closed organ surfaces")
+    ss.add_argument("surface", nargs="+", metavar="NAME=FILE",
+                    help="a closed surface per organ (STL/PLY/OBJ/VTK, cm); the body's outer "
+                         "surface under the reference's name")
+    ss.add_argument("-o", "--output", required=True, help="scene TOML to write")
+    ss.add_argument("--reference", default="tissue", help="the body's (reference) name")
+    for flag, text in (("--estimate", "organs with their own E (estimated)"),
+                       ("--holes", "organs that are holes (cavities, bone)"),
+                       ("--fixed", "fixed boundaries"), ("--force", "force boundaries")):
+        ss.add_argument(flag, action="append", metavar="NAME,...", help=text)
+    ss.add_argument("--nu", type=_finite, default=0.4, help="Poisson ratio (default 0.4)")
+    ss.add_argument("--E", action="append", metavar="NAME=VALUE",
+                    help="E of the reference (default 10) or initial E of an estimated organ")
+    ss.add_argument("--organ-size", type=_finite, default=0.25, help="edge length on organs, cm")
+    ss.add_argument("--far-size", type=_finite, default=1.5, help="edge length far away, cm")
+    _add_overwrite(ss)
+    ss.set_defaults(func=cmd_scene_from_surfaces)
 
     for name, helptext in (("phantom", "the pelvis phantom's two days as label and CT images"),
                            ("phantom-case", "the clinical case on the phantom, labels in → "

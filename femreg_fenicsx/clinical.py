@@ -442,13 +442,18 @@ def register_labels(out: Path, *, planning_labels: Path | str, treatment_labels:
     # far below the uncertainty the residuals leave (EstimateOptions.noise_fraction)
     options = options or EstimateOptions(noise_fraction=0.1)
 
-    def seg_check() -> None:
+    def seg_check() -> dict[str, list[str]]:
+        from femreg_fenicsx.imaging import io  # noqa: PLC0415
+
         p, _ = segment.read_labels(planning_labels, "planning labels")
         t, _ = segment.read_labels(treatment_labels, "treatment labels")
         segment.check_segmentations(p, t, labels, moving_name=str(planning_labels),
                                     fixed_name=str(treatment_labels))
+        # hollow organs' contents, from the planning day (the treatment day's thinner walls
+        # may be broken at the voxel size)
+        return segment.enclosed_labels(io.array_xyz(p), labels)
 
-    on_rank0(comm, "checking the segmentations", seg_check)
+    enclosed = on_rank0(comm, "checking the segmentations", seg_check)
     with timer.stage("meshing", "planning labels → conforming tetrahedral scene"):
         def mk() -> str:
             _, _ = segment.scene_from_labels(planning_labels, labels, out_dir=out / "scene",
@@ -462,7 +467,7 @@ def register_labels(out: Path, *, planning_labels: Path | str, treatment_labels:
     with timer.stage("targets", "treatment labels → target surfaces"):
         names = [b.name for b in scene.moving_boundaries]
         targets = on_rank0(comm, "the treatment-day targets", segment.targets_from_labels,
-                           treatment_labels, labels, names)
+                           treatment_labels, labels, names, enclosed=enclosed)
     with timer.stage("estimation", "estimating E and the forces"):
         fp = forward_problem(scene, md, reuse="krylov")
         rf = ReducedFunctional(fp, targets)
@@ -473,16 +478,25 @@ def register_labels(out: Path, *, planning_labels: Path | str, treatment_labels:
 
 def _competitors(planning: Any, treatment: Any, P: np.ndarray, roi: Any,
                  quick: bool) -> dict[str, dict[str, Any]]:
-    """Demons and B-spline on one image pair (rank 0): mapped landmarks and seconds."""
+    """The image registrations on one pair (rank 0): mapped landmarks, seconds, settings.
+
+    Demons as the paper ran it (Thirion's forces, the field smoothed with σ = 1.5 voxels,
+    3 levels), SimpleITK's fast symmetric forces variant (the strongest Demons measured on the
+    phantom: 0.020 cm mean landmark error against Thirion's 0.060), and a B-spline
+    registration (Mattes MI, L-BFGS-B, 1.5 cm control points, 20000 samples and 50 iterations
+    per level: 0.15 cm against 0.27 with 5000 and 30, at 4x the time)."""
     from femreg_fenicsx.compare.bspline import bspline_registration  # noqa: PLC0415
     from femreg_fenicsx.compare.demons import demons_registration  # noqa: PLC0415
 
+    short_d = {"levels": (4, 2), "iterations": (40, 20)} if quick else {}
+    runs = (("Demons", demons_registration, {"variant": "thirion", **short_d}),
+            ("Demons (fast symmetric)", demons_registration,
+             {"variant": "fast_symmetric", **short_d}),
+            ("B-spline", bspline_registration,
+             {"iterations": 15, "shrink_factors": (4, 2), "smoothing_sigmas": (2.0, 1.0)}
+             if quick else {"max_samples": 20000, "iterations": 50}))
     out = {}
-    kw_d = {"levels": (4, 2), "iterations": (40, 20)} if quick else {}
-    kw_b = {"iterations": 15, "shrink_factors": (4, 2), "smoothing_sigmas": (2.0, 1.0)} \
-        if quick else {}
-    for name, fn, kw in (("Demons", demons_registration, kw_d),
-                         ("B-spline", bspline_registration, kw_b)):
+    for name, fn, kw in runs:
         reg = fn(planning, treatment, roi=roi, **kw)
         out[name] = {"mapped": reg.map_points(P), "seconds": reg.seconds,
                      "parameters": reg.parameters}

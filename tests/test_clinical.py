@@ -168,3 +168,52 @@ def test_labels_in_cli_on_a_small_scene(shared_tmp, capsys):
     assert "landmark errors (cm): organ_centre" in text or MPI.COMM_WORLD.rank != 0
     warped = io.read_image(out / "warped.nii.gz")
     assert warped.GetSize() == (70, 56, 20)
+
+
+@pytest.mark.serial
+def test_scene_from_surfaces_cli(tmp_path, capsys):
+    """One closed STL per organ (a body sphere and an inner organ sphere) → a scene whose
+    boundaries follow the naming rule; a missing file is refused naming it, nothing written."""
+    meshio = pytest.importorskip("meshio")
+    from femreg_fenicsx.scene import Scene
+
+    def icosphere(R, level=3):
+        t = (1 + 5 ** 0.5) / 2
+        V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+                      [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]],
+                     float)
+        F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9],
+                      [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2],
+                      [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
+                      [8, 6, 7], [9, 8, 1]])
+        for _ in range(level):
+            edges = {}
+            Vl, Fn = list(V), []
+            for tri in F:
+                m = []
+                for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+                    key = (min(a, b), max(a, b))
+                    if key not in edges:
+                        edges[key] = len(Vl)
+                        Vl.append(0.5 * (V[a] + V[b]))
+                    m.append(edges[key])
+                Fn += [[tri[0], m[0], m[2]], [tri[1], m[1], m[0]], [tri[2], m[2], m[1]],
+                       [m[0], m[1], m[2]]]
+            V, F = np.array(Vl), np.array(Fn)
+        return R * V / np.linalg.norm(V, axis=1)[:, None], F
+
+    for name, R in (("body", 3.0), ("organ", 1.0)):
+        V, F = icosphere(R)
+        meshio.write(tmp_path / f"{name}.stl", meshio.Mesh(V, [("triangle", F)]))
+    out = tmp_path / "s" / "scene.toml"
+    code = main(["scene-from-surfaces", f"tissue={tmp_path / 'body.stl'}",
+                 f"organ={tmp_path / 'missing.stl'}", "-o", str(out), "--estimate", "organ"])
+    assert code == 2 and "missing.stl" in capsys.readouterr().out
+    assert not out.exists()
+    code = main(["scene-from-surfaces", f"tissue={tmp_path / 'body.stl'}",
+                 f"organ={tmp_path / 'organ.stl'}", "-o", str(out), "--estimate", "organ",
+                 "--force", "body", "--organ-size", "0.4", "--far-size", "0.8"])
+    assert code == 0, capsys.readouterr().out
+    scene = Scene.from_toml(out)
+    assert [s.name for s in scene.subdomains] == ["tissue", "organ"]
+    assert {b.name: b.role for b in scene.boundaries} == {"organ": "free", "body": "force"}

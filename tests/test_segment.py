@@ -349,6 +349,20 @@ def test_hollow_organ_with_a_broken_wall(tmp_path):
     assert inner.any(), "the gap shows as a groove"
     assert np.all(np.abs(dz[inner]) < 0.16 + k.h[2]), \
         "the cavity's surface away from the gap is part of the sac's target"
+    # a wall mostly gone on this day (the cavity's shell under 70 % wall): its contents are
+    # known from the other day, where the wall was resolved
+    c = k.a.copy()
+    c[(k.a == LABELS_A["sac"]) & (np.abs(k.X[..., 2] - center[2]) < 0.5)] = LABELS_A["soft"]
+    assert sg.enclosed_labels(c, LABELS_A)["sac"] == []
+    thin = imio.write_image(k.image(c), tmp_path / "thin.nii.gz")
+    with pytest.raises(SegmentationError, match="'sac'.*pieces"):
+        sg.check_segmentations(thin, None, LABELS_A)
+    sg.check_segmentations(imio.write_image(k.image(), tmp_path / "p.nii.gz"), thin, LABELS_A)
+    t = sg.targets_from_labels(thin, LABELS_A, ["sac"], target_size=0.15,
+                               enclosed=sg.enclosed_labels(k.a, LABELS_A))["sac"]
+    inner = np.linalg.norm(t.vertices - center, axis=1) < 0.5 * (0.5 + R)
+    assert np.all(np.abs(t.vertices[inner, 2] - center[2]) < 0.5 + k.h[2]), \
+        "the cavity's surface away from the missing wall is part of the sac's target"
     # a label really in two pieces (a blob away from the organ) is still refused
     b = a.copy()
     b[np.linalg.norm(k.X - (center + [0.0, 0.0, 1.6]), axis=-1) < 0.25] = LABELS_A["sac"]

@@ -1064,9 +1064,20 @@ def _organ_mask(a: np.ndarray, labels: Mapping[str, int], name: str,
     return np.isin(a, [labels[name], *(labels[h] for h in enclosed.get(name, ()))])
 
 
-def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str) -> np.ndarray:
-    """fill_holes(mask of ``name`` ∪ the labels it encloses); ``"body"``: fill_holes(every
-    non-zero label)."""
+def _merge_enclosed(*maps: Mapping[str, Sequence[str]] | None) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for m in maps:
+        for k, v in (m or {}).items():
+            out.setdefault(k, [])
+            out[k] += [h for h in v if h not in out[k]]
+    return out
+
+
+def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str,
+                 enclosed: Mapping[str, Sequence[str]] | None = None) -> np.ndarray:
+    """fill_holes(mask of ``name`` ∪ the labels it encloses: found on ``a`` itself, and those
+    given in ``enclosed``, e.g. from the other day, where a thin wall was resolved);
+    ``"body"``: fill_holes(every non-zero label)."""
     from scipy import ndimage  # noqa: PLC0415
 
     if name == BODY:
@@ -1076,7 +1087,8 @@ def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str
             raise SegmentationError(f"{where}: no label {name!r} in the label map {sorted(labels)}")
         mask = a == labels[name]
         if mask.any():
-            mask = _organ_mask(a, labels, name)
+            mask = _organ_mask(a, labels, name,
+                               _merge_enclosed(enclosed_labels(a, labels), enclosed))
     if not mask.any():
         raise SegmentationError(f"{where}: label {name!r} (value {labels.get(name, 'any')}) is "
                                 "empty")
@@ -1086,7 +1098,8 @@ def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str
 def targets_from_labels(label_image: Any, labels: Mapping[str, int],
                         names: Sequence[str], *, smoothing_iterations: int = 20,
                         passband: float = 0.01, target_size: float | None = None,
-                        scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None
+                        scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+                        enclosed: Mapping[str, Sequence[str]] | None = None
                         ) -> dict[str, TargetSurface]:
     """Target surfaces (cm, world frame) from the treatment day's label image.
 
@@ -1105,6 +1118,8 @@ def targets_from_labels(label_image: Any, labels: Mapping[str, int],
         target_size: Decimate to about this mean edge length (cm).
         scene_bounds: (lo, hi) corners of the scene mesh (cm): refuse labels whose size does
             not fit it (units off by 10×), and labels in pieces (:func:`check_segmentations`).
+        enclosed: Label → the labels it encloses (:func:`enclosed_labels` of the other day,
+            where a hollow organ's wall was resolved), added to those found on this image.
 
     Not collective.
 
@@ -1122,7 +1137,7 @@ def targets_from_labels(label_image: Any, labels: Mapping[str, int],
     origin, spacing, D = _frame(img)
     out: dict[str, TargetSurface] = {}
     for name in names:
-        mask = np.pad(_filled_mask(a, labels, name, where), 1).astype(np.float32)
+        mask = np.pad(_filled_mask(a, labels, name, where, enclosed), 1).astype(np.float32)
         V, F, _, _ = marching_cubes(mask, level=0.5, spacing=tuple(spacing))
         F = F.astype(np.int64)
         pd = _windowed_sinc(_polydata(V, F), smoothing_iterations, passband, nonmanifold=False) \
@@ -1182,8 +1197,8 @@ def _axis_aligned(img: Any, where: str, resample: bool) -> Any:
 
 def distance_map_from_labels(label_image: Any, labels: Mapping[str, int], name: str, *,
                              resample: bool = False, smoothing: float = 1.0,
-                             scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None
-                             ) -> DistanceMap:
+                             scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
+                             enclosed: Mapping[str, Sequence[str]] | None = None) -> DistanceMap:
     """The paper's vector distance map d(x) = x − C(x) to the boundary of
     ``binary_fill_holes(mask of name)`` (as :func:`targets_from_labels`), on the image's
     voxel-centre grid (cm, world frame). Not collective.
@@ -1224,7 +1239,7 @@ def distance_map_from_labels(label_image: Any, labels: Mapping[str, int], name: 
     img = _axis_aligned(img, where, resample)
     a = _label_array(img, where)
     origin, h, _ = _frame(img)
-    mask = _filled_mask(a, labels, name, where)
+    mask = _filled_mask(a, labels, name, where, enclosed)
     ijk = np.indices(a.shape).transpose(1, 2, 3, 0).astype(float)
     d = np.zeros(a.shape + (3,))
     for side in (mask, ~mask):  # voxels of `side` → nearest voxel of the other side
@@ -1267,9 +1282,12 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
                         fixed_name: str | None = None,
                         extents: Mapping[str, tuple[float, float]] | None = None,
                         scene_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
-                        only: Sequence[str] | None = None) -> None:
+                        only: Sequence[str] | None = None,
+                        enclosed: Mapping[str, Sequence[str]] | None = None) -> None:
     """Refuse unusable label images before anything is written; the message names the file
-    and the label.
+    and the label. A hollow organ (a label that encloses others, :func:`enclosed_labels`) is
+    checked with its contents, as found on that day, on the moving day (where its wall was
+    resolved) or given in ``enclosed``.
 
     Per image (the planning day ``moving`` and, if given, the treatment day ``fixed``): the
     voxels are integers of the label map (or 0); every label is present (an organ missing from
@@ -1300,6 +1318,8 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
 
     labels = _check_label_map(labels)
     ranges = {**EXPECTED_EXTENTS, **(extents or {})}
+    moving_enclosed: dict[str, list[str]] = {}
+    given_enclosed = enclosed
     days = [("moving", moving, moving_name)]
     if fixed is not None:
         days.append(("fixed", fixed, fixed_name))
@@ -1319,7 +1339,11 @@ def check_segmentations(moving: Any, fixed: Any | None, labels: Mapping[str, int
                                     f"{labels} (0 is outside)")
         A = D * spacing[None, :]
         ext: dict[str, float] = {}
-        enclosed = enclosed_labels(a, labels)
+        # a hollow organ's contents: those found on this day and on the moving day (the
+        # planning scan, where its wall was resolved), and those given
+        enclosed = _merge_enclosed(enclosed_labels(a, labels), moving_enclosed, given_enclosed)
+        if day == "moving":
+            moving_enclosed = enclosed
         for name, v in labels.items():
             if only is not None and name not in only:
                 continue

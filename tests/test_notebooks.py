@@ -63,3 +63,22 @@ def test_notebook_user_law(tmp_path):
     assert r["small_spread"] < 0.01
     assert 1.4 < r["nh_over_linear"] < 2.0
     assert 1.1 < r["mr_over_linear"] < r["nh_over_linear"]
+
+
+@pytest.mark.serial
+def test_notebook_phantom_case(tmp_path):
+    """The clinical case end to end on the phantom, quick mode (the paper's 0.1 × 0.1 × 0.3 cm
+    voxels, coarser meshes, short competitor settings): labels in → a new mesh (no inverse
+    crime) → E, warped image, Fig. 8, landmark table. The goals of issue 9 at full settings
+    are in benchmarks/bench_phantom.py; here the prostate E ratio (true 12) within 25 %
+    (measured +14.2 % on 0.5.2 in 31 iterations, 47k dofs: the coarse registration mesh; at
+    the default sizes -4.6 %), the RMS surface distance below the voxel, our landmark error
+    below identity's by 10x (measured 0.018 against 0.48 cm), and every output written."""
+    pytest.importorskip("SimpleITK")
+    r = _run("phantom_case.py", tmp_path)
+    assert 12 * 0.75 < r["E_ratio"] < 12 * 1.25, r
+    assert r["rms_after"] < r["voxel"], r
+    assert r["ours"] < r["identity"] / 10, r
+    assert r["fig8"] == 1, r
+    assert (tmp_path / "registration" / "warped.nii.gz").stat().st_size > 10000
+    assert (tmp_path / "registration" / "report.md").read_text().count("| ours (FEM) |") >= 1

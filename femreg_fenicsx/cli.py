@@ -365,7 +365,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
                                                         args.synthetic_inward is not None),
                             ("--target-labels", args.target_labels)) if v]
     if len(given) > 1:
-        raise FemregError(f"give one kind of targets, got {' and '.join(given)}")
+        raise FemregError(f"give one kind of targets, not both {' and '.join(given)}")
     if not given:
         raise FemregError("no targets: give --target NAME=FILE for each moving surface, "
                           "--target-labels FILE (the other day's label image), or "

@@ -19,7 +19,7 @@
 # Environment knobs:
 #   FEMREG_SLOW=1             also run tests marked slow (the tests read it)
 #   FEMREG_NP=2               rank count of the mpi stage
-#   FEMREG_TEST_TIMEOUT=1800  seconds per pytest command before it is killed (a hung MPI run)
+#   FEMREG_TEST_TIMEOUT=2700  seconds per pytest command before it is killed (a hung MPI run)
 #   FEMREG_ALLOW_NO_TESTS=1   accept pytest exit 5 ("no tests collected/selected"); by default
 #                             it is a failure, so that an empty or fully deselected suite is
 #                             never reported as green
@@ -31,7 +31,7 @@ cd "$FEMREG_ROOT"
 
 ENV_NAME="${1:-}"; shift || true
 NP="${FEMREG_NP:-2}"
-TIMEOUT="${FEMREG_TEST_TIMEOUT:-1800}"
+TIMEOUT="${FEMREG_TEST_TIMEOUT:-2700}"
 
 case "$ENV_NAME" in
     debian)

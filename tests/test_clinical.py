@@ -81,7 +81,7 @@ def test_estimate_refuses_bad_image_inputs_before_writing(tmp_path, capsys):
     cases = [
         (["--target-labels", str(tmp_path / "a.nii.gz")], "label map"),
         (["--target-labels", str(tmp_path / "a.nii.gz"), "--synthetic-inward", "0.5"],
-         "one kind of targets"),
+         "one kind of targets, not both"),
         (["--synthetic-inward", "0.5", "--true-E", "inner=50", "--moving-image",
           str(tmp_path / "b.nii.gz"), "--moving-labels", str(tmp_path / "a.nii.gz"),
           "--labels", "inner=1"], "grid|spacing"),

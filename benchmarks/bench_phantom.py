@@ -182,6 +182,8 @@ def main() -> None:
     p.add_argument("--patients", default="patient1,patient2")
     p.add_argument("--max-iterations", type=int, default=300)
     p.add_argument("--quick", action="store_true", help="short competitor settings")
+    p.add_argument("--noise-fraction", type=float, default=0.1,
+                   help="noise-floor stop of the labels-in estimates (default 0.1)")
     args = p.parse_args()
     out = Path(args.out)
     parts = args.parts.split(",")
@@ -192,7 +194,13 @@ def main() -> None:
     if "same-mesh" in parts:
         res["same_mesh"] = [same_mesh(pt, opts) for pt in patients]
     if "labels" in parts:
-        res["labels"] = [labels_in(pt, out / "phantom_cases", opts, args.quick)
+        # label targets: the noise-floor stop, as `femreg estimate --target-labels` and
+        # `phantom-case` default to (run on to the exact-target tolerances, the nodal forces
+        # fit the segmentation's voxel noise and E drifts: measured 7.9 instead of 12 after
+        # 167 iterations on patient1)
+        lopts = EstimateOptions(max_iterations=args.max_iterations,
+                                noise_fraction=args.noise_fraction)
+        res["labels"] = [labels_in(pt, out / "phantom_cases", lopts, args.quick)
                          for pt in patients]
     write_results(out / f"phantom_{args.env}", res, markdown, plot)
 

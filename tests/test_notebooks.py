@@ -18,13 +18,13 @@ REPO = Path(__file__).resolve().parents[1]
 NOTEBOOKS = REPO / "notebooks"
 
 
-def _run(name: str, tmp_path: Path) -> dict[str, float]:
+def _run(name: str, tmp_path: Path, timeout: float = 600) -> dict[str, float]:
     env = clean_mpi_env()
     env.update({"FEMREG_QUICK": "1", "FEMREG_NOTEBOOK_OUT": str(tmp_path),
                 "PYTHONPATH": os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")]).rstrip(
                     os.pathsep), "MPLBACKEND": "Agg"})
     proc = subprocess.run([sys.executable, str(NOTEBOOKS / name)], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=600)
+                          capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert len(lines) == 1, proc.stdout[-3000:]
@@ -77,7 +77,8 @@ def test_notebook_phantom_case(tmp_path):
     by 10x (measured 0.018 against 0.48 cm: the displacement is well determined), and every
     output written."""
     pytest.importorskip("SimpleITK")
-    r = _run("phantom_case.py", tmp_path)
+    # 216-313 s on 0.5.2 with one other job; over 600 s on the wheel env under a load of 3
+    r = _run("phantom_case.py", tmp_path, timeout=1800)
     assert 12 * 0.5 < r["E_ratio"] < 12 * 1.5, r
     assert r["rms_after"] < r["voxel"], r
     assert r["ours"] < r["identity"] / 10, r

@@ -38,6 +38,7 @@ import numpy as np
 
 from femreg_fenicsx.collective import collective, on_rank0
 from femreg_fenicsx.exceptions import FemregError, ImageError
+from femreg_fenicsx.report import _jsonable
 
 __all__ = ["CASE_FILES", "PhantomCase", "Timer", "image_products", "make_phantom_case",
            "read_landmarks", "register_labels", "run_phantom_case", "write_landmarks"]
@@ -594,18 +595,6 @@ def run_phantom_case(case_dir: Path | str, out: Path | str, *, comm: MPI.Comm = 
     _say(comm, text)
     rf.fp.destroy()
     return report
-
-
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, Mapping):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return o
 
 
 def report_markdown(r: Mapping[str, Any]) -> str:

@@ -60,28 +60,42 @@ def say(*args: object) -> None:
 
 
 class _Capture:
-    """Keeps the last ProfiledLnE the optimizer builds (the model behind lnE_std)."""
+    """Keeps the last ProfiledLnE the optimizer builds (the model behind lnE_std): of the
+    force basis (``profiled_lnE``) or of nodal forces (``profiled_nodal``)."""
 
     def __init__(self) -> None:
         self.last: reduced.ProfiledLnE | None = None
         self._orig = reduced.ReducedFunctional.profiled_lnE
+        self._orig_nodal = reduced.ReducedFunctional.profiled_nodal
 
     def __enter__(self) -> _Capture:
-        orig, cap = self._orig, self
+        orig, orig_nodal, cap = self._orig, self._orig_nodal, self
 
         def profiled_lnE(rf, x, directions):
             cap.last = orig(rf, x, directions)
             return cap.last
 
+        def profiled_nodal(rf, x, sigma, **kw):
+            cap.last = orig_nodal(rf, x, sigma, **kw)
+            return cap.last
+
         reduced.ReducedFunctional.profiled_lnE = profiled_lnE
+        reduced.ReducedFunctional.profiled_nodal = profiled_nodal
         return self
 
     def __exit__(self, *exc: object) -> None:
         reduced.ReducedFunctional.profiled_lnE = self._orig
+        reduced.ReducedFunctional.profiled_nodal = self._orig_nodal
 
 
-def calibration_options(degree: int = 4) -> EstimateOptions:
-    """Polynomial force basis, tolerances 10× tighter than the defaults, no noise floor."""
+def calibration_options(degree: int = 4, forces: str = "polynomial",
+                        noise: float | None = None) -> EstimateOptions:
+    """Polynomial force basis (or nodal forces with the noise level given: the force prior's
+    weight of ``profiled_nodal`` uses it), tolerances 10× tighter than the defaults, no
+    noise floor."""
+    if forces == "nodal":
+        return EstimateOptions(lnE_step_tol=1e-6, f_step_tol=1e-5, noise_fraction=0.0,
+                               noise=noise)
     return EstimateOptions(force_basis="polynomial", force_degree=degree, lnE_step_tol=1e-6,
                            f_step_tol=1e-5, noise_fraction=0.0)
 
@@ -99,14 +113,20 @@ def run_case(md, *, true_E: float, initial_E: float, h: float, noise: float, see
     n_res = rf.evaluate(res.x).n_vertices
     p = prof.n_parameters
     ic = float(prof.inverse_curvature[0])
+    if prof.nodal:  # the prior's weight depends on σ: each σ its own profile
+        std_given = float(prof.std(noise)[0])
+        std_rms = float(rf.profiled_nodal(res.x, res.rms_error).std(res.rms_error)[0])
+        std_dof = None  # nodal forces: no count of fitted parameters
+    else:
+        std_given = noise * np.sqrt(ic)
+        std_rms = res.rms_error * np.sqrt(ic)
+        std_dof = residual_noise_estimate(res.phi, n_res, p) * np.sqrt(ic)
     row = {"true_E": true_E, "initial_E": initial_E, "seed": seed,
            "recovered_E": rec["recovered_E"], "ln_ratio": float(np.log(rec["recovered_E"] / true_E)),
            "iterations": rec["iterations"], "reason": rec["reason"], "phi": res.phi,
            "rms": res.rms_error, "n_residuals": n_res, "n_parameters": p,
            "inverse_curvature": ic,
-           "std_rms": res.rms_error * np.sqrt(ic),
-           "std_dof": residual_noise_estimate(res.phi, n_res, p) * np.sqrt(ic),
-           "std_given": noise * np.sqrt(ic),
+           "std_rms": std_rms, "std_dof": std_dof, "std_given": std_given,
            "reported_lnE_std": (res.lnE_std or {}).get("inner"),
            "profiled_step": float(prof.step[0]), "seconds": time.perf_counter() - t0}
     rf.fp.destroy()
@@ -147,6 +167,9 @@ def summarize(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
              "iterations": float(np.mean([r["iterations"] for r in R])),
              "not_converged": sum(r["reason"] != "converged" for r in R)}
         for k in ("std_rms", "std_dof", "std_given"):
+            if any(r[k] is None for r in R):
+                s[k] = s[k + "_ratio"] = None
+                continue
             s[k] = float(np.mean([r[k] for r in R]))
             s[k + "_ratio"] = s[k] / obs
         out.append(s)
@@ -159,8 +182,11 @@ def markdown(res: dict[str, Any]) -> str:
              f"{res.get('git_commit')})", "",
              f"Mesh size {st['h']}, targets on mesh {st['h_target']}, noise σ = {st['noise']} "
              f"on every target vertex, PN smoothing {st['smooth']}, denoise radius "
-             f"{st['denoise']}, {st['seeds']} seeds per E, polynomial force basis degree "
-             f"{st['degree']}, tolerances lnE 1e-6 / force 1e-5, no noise floor.", "",
+             f"{st['denoise']}, {st['seeds']} seeds per E, "
+             + ("nodal forces (the force prior of profiled_nodal; σ given to the estimate)"
+                if st.get("forces") == "nodal" else
+                f"polynomial force basis degree {st['degree']}")
+             + ", tolerances lnE 1e-6 / force 1e-5, no noise floor.", "",
              "| true E | runs | bias of ln E | observed std ln E | reported: RMS σ̂ | "
              "σ̂ = √(2Φ/(N−p)) | given σ | bound at truth | mean RMS | its |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -171,8 +197,9 @@ def markdown(res: dict[str, Any]) -> str:
             f"| {s['true_E']:g} | {s['n']} | {s['mean_ln_ratio']:+.4f} | "
             f"{s['observed_std']:.4f} ± {s['observed_std_se']:.4f} | "
             f"{s['std_rms']:.4f} ({s['std_rms_ratio']:.2f}×) | "
-            f"{s['std_dof']:.4f} ({s['std_dof_ratio']:.2f}×) | "
-            f"{s['std_given']:.4f} ({s['std_given_ratio']:.2f}×) | "
+            + (f"{s['std_dof']:.4f} ({s['std_dof_ratio']:.2f}×) | " if s["std_dof"] is not None
+               else "— | ")
+            + f"{s['std_given']:.4f} ({s['std_given_ratio']:.2f}×) | "
             + (f"{b:.4f} | " if b is not None else "— | ")
             + f"{s['mean_rms']:.4f} | {s['iterations']:.0f}"
             + (f" ({s['not_converged']} not converged)" if s["not_converged"] else "") + " |")
@@ -195,6 +222,8 @@ def plot(res: dict[str, Any], path: Path) -> None:
         for key, col, lab in (("std_rms", "C0", "RMS σ̂"), ("std_dof", "C1", "√(2Φ/(N−p))"),
                               ("std_given", "C2", "given σ")):
             sd = s[key]
+            if sd is None:
+                continue
             ax.plot(xs, np.exp(-0.5 * ((xs - ln.mean()) / sd) ** 2) / (sd * np.sqrt(2 * np.pi)),
                     color=col, label=f"{lab}: {sd:.3f}")
         ax.set_title(f"true E {s['true_E']:g}: observed std {s['observed_std']:.3f}")
@@ -217,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--denoise", type=float, default=0.0)
     p.add_argument("--degree", type=int, default=4)
     p.add_argument("--bound", action="store_true", help="add the model at the truth")
+    p.add_argument("--forces", choices=("polynomial", "nodal"), default="polynomial",
+                   help="nodal: the nodal-force profile (force prior) with σ given")
     p.add_argument("--tag", default="calibration")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     p.add_argument("--env", default=None)
@@ -224,11 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     h_t = args.h_target or args.h
     md = two_spheres(comm, mesh_size=args.h)
     md_t = two_spheres(comm, mesh_size=h_t) if h_t != args.h else None
-    opts = calibration_options(args.degree)
+    opts = calibration_options(args.degree, args.forces, args.noise)
     env = args.env or default_env()
     stem = args.out / f"uncertainty_{args.tag}_{env}"
     settings = {"h": args.h, "h_target": h_t, "noise": args.noise, "seeds": args.seeds,
-                "smooth": args.smooth, "denoise": args.denoise, "degree": args.degree}
+                "smooth": args.smooth, "denoise": args.denoise, "degree": args.degree,
+                "forces": args.forces}
     res: dict[str, Any] = {"benchmark": "uncertainty_two_spheres", "env": env, **machine_info(),
                            "settings": settings, "runs": []}
     for E, E0 in zip(args.true_E, args.initial_E):
@@ -238,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
                            target_md=md_t)
             res["runs"].append(row)
             say(f"E {E:g} seed {seed}: ln(E/E_true) {row['ln_ratio']:+.4f}, std rms "
-                f"{row['std_rms']:.4f} dof {row['std_dof']:.4f} given {row['std_given']:.4f}, "
+                f"{row['std_rms']:.4f} dof {row['std_dof'] or float('nan'):.4f} given {row['std_given']:.4f}, "
                 f"{row['iterations']} its, {row['seconds']:.1f} s")
             write_json(Path(f"{stem}.json"), res, comm)
     res["summary"] = summarize(res["runs"])

@@ -200,14 +200,16 @@ class EstimationResult:
     timings: dict[str, float]
     trials: list[dict[str, Any]]
     #: linearized standard deviation of ln E per free subdomain, the forces profiled out,
-    #: for residuals of standard deviation ``noise_level`` (a force basis only; None with
-    #: nodal forces)
+    #: for residuals of standard deviation ``noise_level`` (nodal forces: under the prior
+    #: that the force-node displacements are known to within their own RMS,
+    #: :meth:`ReducedFunctional.profiled_nodal`)
     lnE_std: dict[str, float] | None = None
     #: the same for E / E_ref (lnE_std × E / E_ref)
     E_ratio_std: dict[str, float] | None = None
     #: the residual standard deviation used: EstimateOptions.noise ("given") or
     #: sqrt(2Φ/(N − p)) of the final residuals ("estimated"; measured 0.6–0.75× the true
-    #: noise on noisy spheres, so the stds are then lower bounds)
+    #: noise on noisy spheres, so the stds are then lower bounds); nodal forces: the final
+    #: RMS surface distance ("final RMS", a lower bound: the forces fit part of the noise)
     noise_level: float | None = None
     noise_source: str | None = None
     #: why the estimate is not trustworthy (empty: none found); see :func:`trust_warnings`
@@ -851,7 +853,9 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     lnE_std = parameter_std = correlations = E_ratio_std = sigma = None
     no_sigma = []
     if prof is not None:
-        if opts.noise is not None or ev.n_vertices > prof.n_parameters:
+        if prof.nodal:
+            sigma = prof.sigma
+        elif opts.noise is not None or ev.n_vertices > prof.n_parameters:
             sigma = prof.noise_level(ev.phi, ev.n_vertices, opts.noise)
         else:
             no_sigma.append(f"no standard deviations: {prof.n_parameters} fitted parameters "
@@ -873,18 +877,22 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     warnings = trust_warnings(rf, x, reason, ev.rms, E_min, lnE_std,
                               parameter_bounds=opts.parameter_bounds, correlations=correlations)
     warnings += no_sigma
+    if prof is not None and prof.nodal and lnE_std is not None:
+        warnings += valley_warnings(rf, prof, lnE_std, opts.lnE_step_tol)
     for w in warnings:
         log.warning("not trustworthy: %s", w)
     return EstimationResult(
         E=E, E_ratio={k: v / E_ref for k, v in E.items()}, x=x, phi=ev.phi,
         rms_error=ev.rms, iterations=counter["it"], reason=reason, history=rec.records,
         lnE_std=lnE_std, E_ratio_std=E_ratio_std, noise_level=sigma,
-        noise_source=None if sigma is None else ("given" if opts.noise is not None
-                                                 else "estimated"),
+        noise_source=None if sigma is None else (
+            "given" if opts.noise is not None else
+            "final RMS" if prof is not None and prof.nodal else "estimated"),
         warnings=warnings, parameters=rf.parameters_of(x),
         parameter_std=parameter_std, correlations=correlations,
         timings={"total_s": counter["elapsed0"] + time.perf_counter() - t_start,
                  **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,
+                 "uncertainty_s": float(counter.get("uncertainty_s", 0.0)),
                  "adjoint_solves": rf.n_adjoint},
         trials=trials)
 
@@ -938,6 +946,28 @@ def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float
         if std > UNIDENTIFIABLE_STD:
             out.append(f"E[{name}] is practically unidentifiable: relative standard deviation "
                        f"{100 * std:.3g} % (> {100 * UNIDENTIFIABLE_STD:g} %)")
+    return out
+
+
+def valley_warnings(rf: ReducedFunctional, prof: ProfiledLnE, lnE_std: dict[str, float],
+                    tol: float) -> list[str]:
+    """Nodal forces: an E whose profiled Gauss–Newton step (the forces following under
+    their prior, :meth:`ReducedFunctional.profiled_nodal`) is still above ``tol`` and a
+    tenth of its standard deviation sits in a valley where E and the forces trade off: the
+    F-fixed stopping rule called it converged, but E would still move. Not collective (the
+    same inputs on every rank)."""
+    out = []
+    for name, step in zip(rf.E_names, prof.step):
+        std = lnE_std[name]
+        if abs(step) > max(tol, 0.1 * std):
+            out.append(f"E[{name}] sits in a valley where E and the nodal forces trade off: "
+                       f"with the forces following, ln E would still move by {step:+.3g} "
+                       f"({abs(step) / max(std, 1e-300):.2g} standard deviations); the result "
+                       "depends on where the optimizer stopped (a smooth force basis, "
+                       "force_basis='laplace-beltrami' or 'polynomial', determines E better)")
+    if not prof.converged:
+        out.append(f"the profiled curvature of ln E did not converge in {prof.iterations} "
+                   "CGLS iterations: the standard deviations are lower bounds")
     return out
 
 
@@ -1237,8 +1267,20 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
 
     try:
         x, reason = _loop()
-        # the profiled Gauss–Newton model at the end: the uncertainty of ln E (basis only)
-        prof = profile(x) if profile is not None and (rf.n_E or rf.n_theta) else None
+        # the profiled Gauss–Newton model at the end: the uncertainty of ln E and θ (nodal
+        # forces: under the force prior of ReducedFunctional.profiled_nodal)
+        prof = None
+        if rf.n_E or rf.n_theta:
+            if profile is not None:
+                prof = profile(x)
+            elif rf.n_F:
+                t_prof = time.perf_counter()
+                prof = rf.profiled_nodal(x, opts.noise if opts.noise is not None
+                                         else max(rf.rms(x), 1e-9 * _scene_length(rf)))
+                counter["uncertainty_s"] = time.perf_counter() - t_prof
+                log.info("uncertainty (nodal forces profiled out): %d CGLS iterations, %.1f s%s",
+                         prof.iterations, counter["uncertainty_s"],
+                         "" if prof.converged else " (not converged: lower bounds)")
         return x, reason, prof
     finally:
         if dtn is not None:

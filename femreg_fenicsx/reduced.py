@@ -131,6 +131,16 @@ class ProfiledLnE:
         default_factory=lambda: np.zeros(0))
     #: correlations of [ln E (free subdomains), θ] from H⁻¹, the forces profiled out
     correlation: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    #: nodal forces (:meth:`ReducedFunctional.profiled_nodal`): the parameters' profiled
+    #: curvature came from CGLS iterations per parameter; ``converged`` False means it is an
+    #: upper bound (the standard deviations lower bounds)
+    iterations: int = 0
+    converged: bool = True
+    #: the force model's fitted-parameter count is not known (nodal forces: up to one per
+    #: force dof), so no residual-based noise estimate sqrt(2Φ/(N − p)) exists
+    nodal: bool = False
+    #: nodal forces: the residual standard deviation the force prior's weight used
+    sigma: float | None = None
 
     def std(self, sigma: float) -> np.ndarray:
         """Linearized standard deviation of ln E for residuals of standard deviation σ."""
@@ -144,7 +154,9 @@ class ProfiledLnE:
     def n_parameters(self) -> int:
         """The number of parameters the joint model fits: the numerical rank of JᵀJ (free
         ln E, force coefficients, rigid coefficients, θ) — the p of
-        :func:`residual_noise_estimate`."""
+        :func:`residual_noise_estimate`. Nodal forces: unknown (−1)."""
+        if self.nodal:
+            return -1
         H = np.asarray(self.hessian, dtype=float)
         if H.size == 0:
             return 0
@@ -158,6 +170,9 @@ class ProfiledLnE:
         residuals (one per moving vertex) with :attr:`n_parameters` fitted."""
         if noise is not None:
             return float(noise)
+        if self.nodal:
+            raise FemregError("residual noise estimate: nodal forces fit an unknown number of "
+                              "parameters; give the noise level")
         return residual_noise_estimate(phi, n_residuals, self.n_parameters)
 
     def std_of(self, phi: float, n_residuals: int, noise: float | None = None) -> np.ndarray:
@@ -184,6 +199,106 @@ def residual_noise_estimate(phi: float, n_residuals: int, n_params: int) -> floa
                           "parameters leave no degree of freedom to estimate the noise from; "
                           "give the noise level")
     return float(np.sqrt(2.0 * phi / dof))
+
+
+class _NodalJacobian:
+    """The Gauss–Newton Jacobian of the distance residuals at x with respect to the
+    force-node displacements w, applied matrix-free (a Dirichlet-to-Neumann map at the
+    current E, then a tangent solve; the rigid columns projected out exactly): :meth:`A`
+    maps a global w to this rank's residual rows, :meth:`AT` back. Residual-space vectors
+    hold this rank's owned moving vertices (:meth:`dot` sums over ranks). For
+    :meth:`ReducedFunctional.profiled_nodal`; owns a DtN factorization (:meth:`destroy`).
+    Collective."""
+
+    def __init__(self, rf: ReducedFunctional, x: np.ndarray) -> None:
+        self.rf = rf
+        self.ev = ev = rf.evaluate(x)
+        self.fp = fp = rf.fp
+        self.E, _ = rf.split(x)
+        uarr = fp.vertex_values(ev.u).reshape(-1, 3)
+        self._n_arr = uarr.size
+        self._jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks],
+                                             rf.targets[name])
+                     for name, nodes in fp.surfaces.items()}
+        self.r_cur = np.concatenate([residuals(nodes.local_coords() + uarr[nodes.blocks],
+                                               rf.targets[name])[0].ravel()
+                                     for name, nodes in fp.surfaces.items()])
+        self._Q: list[np.ndarray] = []  # orthonormal rigid columns
+        for mode in rf._R:
+            q = self.to_res(mode)
+            for qq in self._Q:
+                q = q - self.dot(qq, q) * qq
+            nq = math.sqrt(max(self.dot(q, q), 0.0))
+            if nq > 0.0:
+                self._Q.append(q / nq)
+        self.dtn = fp.dirichlet_to_neumann() if rf.n_F else None
+
+    def dot(self, a: np.ndarray, b: np.ndarray) -> float:
+        """a · b of two residual-space vectors (summed over ranks)."""
+        return float(self.fp.comm.allreduce(float(a @ b), op=MPI.SUM))
+
+    def to_res(self, du: PETSc.Vec) -> np.ndarray:
+        """The residuals' first-order change for a solution change du."""
+        darr = self.fp.vertex_values(du).reshape(-1, 3)
+        return np.concatenate([np.einsum("nij,nj->ni", self._jac[name], darr[nodes.blocks])
+                               .ravel() for name, nodes in self.fp.surfaces.items()])
+
+    def proj(self, v: np.ndarray) -> np.ndarray:
+        """v with its rigid-column part removed."""
+        for q in self._Q:
+            v = v - self.dot(q, v) * q
+        return v
+
+    def A(self, y: np.ndarray) -> np.ndarray:
+        fp, rf = self.fp, self.rf
+        b = fp.force_vector(rf.project_forces(self.dtn.apply(y)))
+        du = fp.tangent_solve(b)
+        b.destroy()
+        out = self.to_res(du)
+        du.destroy()
+        return self.proj(out)
+
+    def AT(self, rho: np.ndarray) -> np.ndarray:
+        fp, rf = self.fp, self.rf
+        rho = self.proj(rho)
+        garr = np.zeros(self._n_arr)
+        g3 = garr.reshape(-1, 3)
+        k = 0
+        for name, nodes in fp.surfaces.items():
+            m = 3 * nodes.blocks.size
+            np.add.at(g3, nodes.blocks,
+                      np.einsum("nji,nj->ni", self._jac[name], rho[k:k + m].reshape(-1, 3)))
+            k += m
+        g3[rf._fixed_owned] = 0.0
+        g = fp.adjoint_rhs(garr)
+        lam = fp.adjoint(g)
+        g.destroy()
+        out = self.dtn.apply(rf.project_forces(fp.force_gradient(lam)))
+        lam.destroy()
+        return np.asarray(out, dtype=float)
+
+    def parameter_columns(self) -> list[np.ndarray]:
+        """Each parameter's residual response with the force nodes held (w fixed): ln E of
+        every free subdomain, then each θ; rigid part projected out. Collective."""
+        fp, rf, ev = self.fp, self.rf, self.ev
+        cols = []
+        y = fp.K.createVecLeft()
+        for name, j, scale in ([("E", int(j), float(self.E[j])) for j in rf._free]
+                               + [(n, j, 1.0) for n, j in rf.theta]):
+            fp.dK_u(j, ev.u, y, name=name)
+            y.scale(-scale)
+            du = fp.tangent_solve(y)  # F held
+            col = self.to_res(du)
+            if rf.n_F:  # w held: take back the response to the force nodes' own motion
+                col = col - self.A(fp.restrict_to_forces(du))
+            cols.append(self.proj(col))
+            du.destroy()
+        y.destroy()
+        return cols
+
+    def destroy(self) -> None:
+        if self.dtn is not None:
+            self.dtn.destroy()
 
 
 class ReducedFunctional:
@@ -687,6 +802,94 @@ class ReducedFunctional:
                            hessian=H, gradient=g, jtr=jtr,
                            theta_inverse_curvature=np.diag(Hinv)[len(g) - nt:].copy(),
                            correlation=C / np.outer(d, d))
+
+    def profiled_nodal(self, x: np.ndarray, sigma: float, *, prior: float | None = None,
+                       rtol: float = 1e-3, maxiter: int = 100) -> ProfiledLnE:
+        """Gauss–Newton model of ln E (and θ) with *nodal* forces profiled out.
+
+        With one force unknown per force dof the first-order model alone does not determine
+        E: where force nodes can slide along their targets (tangential motion costs nothing
+        to first order), a pattern of force-node displacements — often huge and oscillating
+        — cancels the residual change of any E change, and the profiled curvature is ~0 on
+        a sphere and a box alike. What separates them is how large that pattern has to be.
+        So the forces are profiled out under a prior: the force-node displacements w are
+        known to within ``prior`` (τ, default: their own RMS at x, floored at σ) per
+        component. With residuals of standard deviation ``sigma`` (σ) this is ridge
+        regression, and
+
+            S = J_pᵀ (I − A (AᵀA + λ I)⁻¹ Aᵀ) J_p,   λ = (σ / τ)²,
+
+        the profiled curvature of the parameters p = [ln E (free), θ] (the inverse posterior
+        covariance times σ²). A: the residuals' response to w (a Dirichlet-to-Neumann map at
+        the current E, then a tangent solve), rigid columns profiled out exactly, J_p: each
+        parameter's response with w held. An E that only a force pattern much larger than
+        τ could compensate keeps its curvature (std ≈ σ/√S); one that a pattern of size τ
+        compensates gets std ≈ τ / |y| whatever the noise (y the pattern per unit ln E).
+        Solved per parameter by damped CGLS (a tangent, an adjoint and two DtN solves per
+        iteration), stopped when ten iterations lower the objective by < ``rtol`` of it;
+        ``converged`` False means S is an upper bound. ``step``: the profiled Gauss–Newton
+        step −S⁻¹ (I − P)J_pᵀ r. Costs one factorization (the DtN map). Collective.
+        """
+        op = _NodalJacobian(self, x)
+        ev, fp, dot, A, AT, r_cur = op.ev, op.fp, op.dot, op.A, op.AT, op.r_cur
+        try:
+            w = fp.restrict_to_forces(ev.u) if self.n_F else np.zeros(0)
+            tau = float(prior) if prior is not None else max(
+                float(np.sqrt(np.mean(w**2))) if w.size else 0.0, float(sigma))
+            if not tau > 0:
+                raise FemregError(f"profiled_nodal: prior = {tau!r}, expected > 0")
+            lam_ = (float(sigma) / tau) ** 2
+            cols = op.parameter_columns()
+            n_p = len(cols)
+            R: list[np.ndarray] = []
+            Y: list[np.ndarray] = []
+            its, ok = 0, True
+            for col in cols:
+                res_k = col.copy()
+                yk = np.zeros(self.n_F)
+                if self.n_F:
+                    s_ = AT(res_k)
+                    p = s_.copy()
+                    gamma = float(s_ @ s_)  # global vectors: the same on every rank
+                    obj = dot(res_k, res_k)
+                    drops: list[float] = []
+                    done = gamma <= 1e-30 * max(obj, 1e-300)
+                    for _ in range(maxiter):
+                        if done:
+                            break
+                        q = A(p)
+                        delta = dot(q, q) + lam_ * float(p @ p)
+                        its += 1
+                        if delta <= 0.0:
+                            break
+                        alpha = gamma / delta
+                        yk = yk + alpha * p
+                        res_k = res_k - alpha * q
+                        s_ = AT(res_k) - lam_ * yk
+                        gnew = float(s_ @ s_)
+                        drops.append(alpha * gamma)  # the objective falls by this much
+                        obj = max(obj - alpha * gamma, 0.0)
+                        p = s_ + (gnew / gamma) * p
+                        gamma = gnew
+                        if len(drops) >= 10 and sum(drops[-10:]) <= rtol * obj:
+                            done = True
+                    ok = ok and done
+                R.append(res_k)
+                Y.append(yk)
+            S = (np.array([[dot(a, b) + lam_ * float(ya @ yb) for b, yb in zip(R, Y)]
+                           for a, ya in zip(R, Y)]) if n_p else np.zeros((0, 0)))
+            gp = np.array([dot(a, r_cur) for a in R])
+        finally:
+            op.destroy()
+        Sinv = np.linalg.pinv(S, rcond=1e-14, hermitian=True) if n_p else S
+        step = -Sinv @ gp
+        d = np.sqrt(np.maximum(np.diag(Sinv), 1e-300))
+        n = self.n_E
+        return ProfiledLnE(step=step[:n], inverse_curvature=np.diag(Sinv)[:n].copy(),
+                           hessian=S, gradient=gp, jtr=gp,
+                           theta_inverse_curvature=np.diag(Sinv)[n:].copy(),
+                           correlation=Sinv / np.outer(d, d) if n_p else S,
+                           iterations=its, converged=ok, nodal=True, sigma=float(sigma))
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """(Φ, ∇Φ) with one forward and one adjoint solve. Collective."""

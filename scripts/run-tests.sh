@@ -20,6 +20,8 @@
 #   FEMREG_SLOW=1             also run tests marked slow (the tests read it)
 #   FEMREG_NP=2               rank count of the mpi stage
 #   FEMREG_TEST_TIMEOUT=2700  seconds per pytest command before it is killed (a hung MPI run)
+#   FEMREG_PHANTOM_NOTEBOOK=0 skip the phantom notebook test (5-15 min; .ci/run sets it for the
+#                             wheel and chroot envs)
 #   FEMREG_ALLOW_NO_TESTS=1   accept pytest exit 5 ("no tests collected/selected"); by default
 #                             it is a failure, so that an empty or fully deselected suite is
 #                             never reported as green

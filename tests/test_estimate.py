@@ -278,13 +278,18 @@ def test_profiled_lnE_model(md):
     rf.fp.destroy()
 
 
-def test_no_lnE_std_with_nodal_forces(md):
-    """Nodal forces: no profiled uncertainty is reported (E is not determined to first
-    order when every node's force is free)."""
+def test_lnE_std_with_nodal_forces(md):
+    """Nodal forces: a profiled standard deviation is reported (under the force prior of
+    ``profiled_nodal``), with the final RMS as its noise level unless one is given, in
+    which case it scales with it."""
     rf = _make_rf(md, true_E=100.0, initial_E=200.0)
     res = estimate(rf, EstimateOptions(max_iterations=2))
+    assert res.lnE_std is not None and res.as_dict()["lnE_std"] == res.lnE_std
+    assert res.noise_source == "final RMS" and res.noise_level == pytest.approx(res.rms_error)
+    res2 = estimate(rf, EstimateOptions(max_iterations=2, noise=0.05))
     rf.fp.destroy()
-    assert res.lnE_std is None and res.as_dict()["lnE_std"] is None
+    assert res2.noise_source == "given" and res2.noise_level == 0.05
+    assert res2.lnE_std["inner"] > res.lnE_std["inner"], (res.lnE_std, res2.lnE_std)
 
 
 # --- history, checkpoint, resume -----------------------------------------------------------------

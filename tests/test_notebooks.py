@@ -77,6 +77,11 @@ def test_notebook_phantom_case(tmp_path):
     by 10x (measured 0.018 against 0.48 cm: the displacement is well determined), and every
     output written."""
     pytest.importorskip("SimpleITK")
+    if os.environ.get("FEMREG_PHANTOM_NOTEBOOK", "1") == "0":
+        pytest.skip("FEMREG_PHANTOM_NOTEBOOK=0: CI runs this 5-15 minute notebook on the host's "
+                    "Debian env only; its parts (labels in, segmentation, competitors, images) "
+                    "are tested on every env by test_clinical, test_segment, test_compare and "
+                    "test_imaging")
     # 216-313 s on 0.5.2 with one other job; over 600 s on the wheel env under a load of 3
     r = _run("phantom_case.py", tmp_path, timeout=1800)
     assert 12 * 0.5 < r["E_ratio"] < 12 * 1.5, r

@@ -469,6 +469,11 @@ def register_labels(out: Path, *, planning_labels: Path | str, treatment_labels:
         names = [b.name for b in scene.moving_boundaries]
         targets = on_rank0(comm, "the treatment-day targets", segment.targets_from_labels,
                            treatment_labels, labels, names, enclosed=enclosed)
+        if options.noise is None:  # the segmentations' voxel quantization, both days
+            options = dataclasses.replace(
+                options, noise=on_rank0(comm, "the targets' quantization noise",
+                                        segment.quantization_noise, treatment_labels, targets),
+                noise_label="voxel quantization")
     with timer.stage("estimation", "estimating E and the forces"):
         fp = forward_problem(scene, md, reuse="krylov")
         rf = ReducedFunctional(fp, targets)
@@ -582,7 +587,9 @@ def run_phantom_case(case_dir: Path | str, out: Path | str, *, comm: MPI.Comm = 
     got = float(res.E_ratio["prostate"])
     report = {"case": str(case.directory), "patient": case.truth["patient"],
               "E_ratio": {"true": true_ratio, "estimated": got,
-                          "relative_error": got / true_ratio - 1.0},
+                          "relative_error": got / true_ratio - 1.0,
+                          "std": (res.E_ratio_std or {}).get("prostate"),
+                          "noise_level": res.noise_level, "noise_source": res.noise_source},
               "trusted": res.trusted, "warnings": res.warnings, "reason": res.reason,
               "iterations": res.iterations, "dofs": rf.fp.dofs, "surfaces": surfaces,
               "voxel": case.truth["spacing"], "landmarks": tables, "products": products,
@@ -601,7 +608,10 @@ def report_markdown(r: Mapping[str, Any]) -> str:
     """The phantom case's report as markdown."""
     e = r["E_ratio"]
     lines = [f"# Pelvis phantom, {r['patient']}: labels in → registration out", "",
-             f"Prostate E ratio: **{e['estimated']:.4g}** (true {e['true']:.4g}, "
+             f"Prostate E ratio: **{e['estimated']:.4g}**"
+             + (f" ± {e['std']:.2g} (1σ, linearized, noise {e['noise_level']:.3g} cm "
+                f"{e['noise_source']})" if e.get("std") is not None else "")
+             + f" (true {e['true']:.4g}, "
              f"{100 * e['relative_error']:+.2f} %); {r['iterations']} iterations, "
              f"{r['dofs']} dofs; {r['reason']}"
              + ("" if r["trusted"] else " — **not trusted**: " + "; ".join(r["warnings"])), "",

@@ -741,6 +741,14 @@ class ForwardProblem:
         self.stats.assemble_s += time.perf_counter() - t0
 
     # --- factorization and solves ----------------------------------------------------------------
+    def factorize_current(self) -> None:
+        """Factorize K now unless the kept factorization is of the current K: before many
+        solves at one E (an uncertainty profile), so that each is a triangular solve rather
+        than Krylov iterations preconditioned by an older factorization (measured at 70k
+        dofs: 1.3 s per solve that way). Collective."""
+        if self._fact_version != self._version:
+            self.factorize()
+
     def factorize(self) -> float:
         """(Re)factorize K now; returns the seconds it took. Collective."""
         t0 = time.perf_counter()

@@ -355,6 +355,9 @@ class HyperelasticProblem(ForwardProblem):
         rigid part, as the state returned does on floating scenes). Collective."""
         return self._pinned_solve(g, project_rhs=True)
 
+    def factorize_current(self) -> None:
+        """Nothing: the tangent solves are of the last state's tangent, not of K."""
+
     def tangent_solve(self, y: PETSc.Vec) -> PETSc.Vec:
         """δu = Π J⁻¹ y at the last state: the returned state's derivative along a residual
         change y. Collective."""

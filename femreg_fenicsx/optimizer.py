@@ -110,6 +110,9 @@ class EstimateOptions:
     #: (None: estimated from the final residuals as sqrt(2Φ/(N − p)), measured 0.6–0.75×
     #: the true level on noisy spheres)
     noise: float | None = None
+    #: what ``noise`` is, for the result's ``noise_source`` (default "given"; e.g. "voxel
+    #: quantization" for label targets, :func:`femreg_fenicsx.imaging.segment.quantization_noise`)
+    noise_label: str | None = None
     #: bounds of parameter controls (``ReducedFunctional(parameters=...)``) by parameter
     #: name; a parameter not listed is unbounded
     parameter_bounds: dict[str, tuple[float | None, float | None]] = dataclasses.field(
@@ -180,6 +183,8 @@ class EstimateOptions:
         self.parameter_bounds = {k: (None if b[0] is None else float(b[0]),
                                      None if b[1] is None else float(b[1]))
                                  for k, b in self.parameter_bounds.items()}
+        if self.noise_label is not None and not isinstance(self.noise_label, str):
+            raise SceneError(f"noise_label = {self.noise_label!r}, expected a string or None")
         if not isinstance(self.two_trial, bool | np.bool_):
             raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
         self.two_trial = bool(self.two_trial)
@@ -877,7 +882,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     warnings = trust_warnings(rf, x, reason, ev.rms, E_min, lnE_std,
                               parameter_bounds=opts.parameter_bounds, correlations=correlations)
     warnings += no_sigma
-    if prof is not None and prof.nodal and lnE_std is not None:
+    if prof is not None and lnE_std is not None:
         warnings += valley_warnings(rf, prof, lnE_std, opts.lnE_step_tol)
     for w in warnings:
         log.warning("not trustworthy: %s", w)
@@ -886,7 +891,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         rms_error=ev.rms, iterations=counter["it"], reason=reason, history=rec.records,
         lnE_std=lnE_std, E_ratio_std=E_ratio_std, noise_level=sigma,
         noise_source=None if sigma is None else (
-            "given" if opts.noise is not None else
+            (opts.noise_label or "given") if opts.noise is not None else
             "final RMS" if prof is not None and prof.nodal else "estimated"),
         warnings=warnings, parameters=rf.parameters_of(x),
         parameter_std=parameter_std, correlations=correlations,
@@ -951,20 +956,24 @@ def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float
 
 def valley_warnings(rf: ReducedFunctional, prof: ProfiledLnE, lnE_std: dict[str, float],
                     tol: float) -> list[str]:
-    """Nodal forces: an E whose profiled Gauss–Newton step (the forces following under
-    their prior, :meth:`ReducedFunctional.profiled_nodal`) is still above ``tol`` and a
-    tenth of its standard deviation sits in a valley where E and the forces trade off: the
-    F-fixed stopping rule called it converged, but E would still move. Not collective (the
-    same inputs on every rank)."""
+    """An E whose profiled Gauss–Newton step (the forces following: a force basis's joint
+    model, or nodal forces under their prior, :meth:`ReducedFunctional.profiled_nodal`) is
+    still above ``tol`` and a tenth of its standard deviation sits in a valley where E and
+    the forces trade off: the F-fixed stopping rule called it converged, but E would still
+    move. Not collective (the same inputs on every rank)."""
     out = []
     for name, step in zip(rf.E_names, prof.step):
         std = lnE_std[name]
         if abs(step) > max(tol, 0.1 * std):
-            out.append(f"E[{name}] sits in a valley where E and the nodal forces trade off: "
-                       f"with the forces following, ln E would still move by {step:+.3g} "
+            what, fix = (("the nodal forces", "a smooth force basis, force_basis="
+                          "'laplace-beltrami' or 'polynomial', determines E better")
+                         if prof.nodal else
+                         ("the force-basis coefficients", "a smaller lnE_step_tol or "
+                          "noise_fraction lets it go on"))
+            out.append(f"E[{name}] sits in a valley where E and {what} trade off: with the "
+                       f"forces following, ln E would still move by {step:+.3g} "
                        f"({abs(step) / max(std, 1e-300):.2g} standard deviations); the result "
-                       "depends on where the optimizer stopped (a smooth force basis, "
-                       "force_basis='laplace-beltrami' or 'polynomial', determines E better)")
+                       f"depends on where the optimizer stopped ({fix})")
     if not prof.converged:
         out.append(f"the profiled curvature of ln E did not converge in {prof.iterations} "
                    "CGLS iterations: the standard deviations are lower bounds")

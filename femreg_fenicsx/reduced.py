@@ -830,6 +830,8 @@ class ReducedFunctional:
         ``converged`` False means S is an upper bound. ``step``: the profiled Gauss–Newton
         step −S⁻¹ (I − P)J_pᵀ r. Costs one factorization (the DtN map). Collective.
         """
+        self.evaluate(x)
+        self.fp.factorize_current()  # many solves at this E ahead
         op = _NodalJacobian(self, x)
         ev, fp, dot, A, AT, r_cur = op.ev, op.fp, op.dot, op.A, op.AT, op.r_cur
         try:

@@ -58,6 +58,9 @@ def test_report_markdown_has_the_tables():
          "products": {}, "timings": {"meshing": 1.0, "estimation": 2.0}, "total_seconds": 3.0}
     text = report_markdown(r)
     assert "**12.5** (true 12, +4.17 %)" in text
+    r["E_ratio"].update(std=0.61, noise_level=0.0171, noise_source="final RMS")
+    assert ("**12.5** ± 0.61 (1σ, linearized, noise 0.0171 cm final RMS) (true 12, +4.17 %)"
+            in report_markdown(r))
     assert "| prostate | 0.4000 | 0.6000 | 0.0200 | 0.0500 |" in text
     assert "| TABLE |" in text and "| **total** | **3.0** |" in text
 

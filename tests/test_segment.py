@@ -23,6 +23,7 @@ scene.
 import femreg_fenicsx  # noqa: F401, I001
 
 import dataclasses
+import math
 
 from mpi4py import MPI
 
@@ -39,6 +40,7 @@ from femreg_fenicsx import mesh as meshmod  # noqa: E402
 from femreg_fenicsx.exceptions import SegmentationError  # noqa: E402
 from femreg_fenicsx.imaging import io as imio  # noqa: E402
 from femreg_fenicsx.imaging import segment as sg  # noqa: E402
+from femreg_fenicsx.misfit import TargetSurface  # noqa: E402
 from femreg_fenicsx.scene import Scene  # noqa: E402
 
 pytestmark = pytest.mark.serial
@@ -608,3 +610,30 @@ def test_hole_through_the_skin(tmp_path):
     for name in ("bone", "body", "sac_cavity"):
         assert np.all(ncell[ftag == scene.boundary(name).tag] == 1), name
     assert np.all(ftag[ncell == 1] > 0)
+
+
+def test_quantization_noise_follows_the_image_axes():
+    """σ² = days Σ_i (m_i h_i)² / 12 area-averaged: a thin plate whose large faces face
+    world x, on a grid whose coarse axis (0.3 cm) is rotated onto world x, has nearly the
+    coarse axis's quantization; rotated onto world y instead, nearly the fine axes'."""
+    a = 0.01  # the plate: 0.01 × 1 × 1 along world x, y, z
+    V = np.array([[x, y, z] for x in (0, a) for y in (0, 1) for z in (0, 1)], dtype=float)
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    F = np.array([t for q in quads for t in ((q[0], q[1], q[2]), (q[0], q[2], q[3]))])
+    target = TargetSurface("plate", V, F)
+    h = np.array([0.1, 0.1, 0.3])
+    img = sitk.Image(4, 4, 4, sitk.sitkUInt8)
+    img.SetSpacing(tuple(h))
+    area = 2 * (1.0 + a + a)
+
+    def expected(hx, hy, hz, days=2):
+        return math.sqrt(days * (2 * hx**2 + 2 * a * hy**2 + 2 * a * hz**2) / 12 / area)
+
+    # image axes (columns of D) onto world: axis 2 (0.3) → x, axis 0 → y, axis 1 → z
+    img.SetDirection((0, 0, 1, 1, 0, 0, 0, 1, 0))
+    got = sg.quantization_noise(img, {"plate": target})
+    assert got == pytest.approx(expected(0.3, 0.1, 0.1), rel=1e-12)
+    # axis 2 → y instead: the plate's faces see the fine spacing
+    img.SetDirection((1, 0, 0, 0, 0, 1, 0, -1, 0))
+    got = sg.quantization_noise(img, {"plate": target}, days=1)
+    assert got == pytest.approx(expected(0.1, 0.3, 0.1, days=1), rel=1e-12)

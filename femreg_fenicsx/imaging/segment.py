@@ -59,7 +59,8 @@ from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
 
 __all__ = ["DEFAULT_LABELS", "EXPECTED_EXTENTS", "LabelSurfaces", "PHANTOM_ROLES", "check_segmentations",
            "check_surfaces", "enclosed_labels",
-           "distance_map_from_labels", "label_surfaces", "read_labels", "scene_from_labels",
+           "distance_map_from_labels", "label_surfaces", "quantization_noise", "read_labels",
+           "scene_from_labels",
            "scene_from_surfaces", "targets_from_labels"]
 
 log = logging.getLogger(__name__)
@@ -1093,6 +1094,31 @@ def _filled_mask(a: np.ndarray, labels: Mapping[str, int], name: str, where: str
         raise SegmentationError(f"{where}: label {name!r} (value {labels.get(name, 'any')}) is "
                                 "empty")
     return ndimage.binary_fill_holes(mask)
+
+
+def quantization_noise(label_image: Any, targets: Mapping[str, TargetSurface], *,
+                       days: int = 2) -> float:
+    """The standard deviation of the distance residuals that segmenting on the voxel grid
+    leaves: a boundary placed to the nearest voxel face is off along each image axis i by a
+    uniform error of width h_i, i.e. by σ² = Σ_i (m_i h_i)² / 12 along a surface normal with
+    components m_i in the image axes; averaged over the targets' area and summed over
+    ``days`` independent segmentations (2: the moving surfaces come from the other day's
+    labels on the same kind of grid). A model (smoothing lowers it, segmentation mistakes
+    raise it) for the noise level of label targets when none is given. Not collective."""
+    img, _ = read_labels(label_image)
+    _, h, D = _frame(img)
+    num = den = 0.0
+    for t in targets.values():
+        V, F = np.asarray(t.vertices, float), np.asarray(t.triangles, int)
+        n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+        area2 = np.linalg.norm(n, axis=1)
+        ok = area2 > 0
+        m = (n[ok] / area2[ok, None]) @ D  # the normal's components along the image axes
+        num += float(np.sum(0.5 * area2[ok] * np.sum((m * h) ** 2, axis=1) / 12.0))
+        den += float(np.sum(0.5 * area2[ok]))
+    if den <= 0:
+        raise SegmentationError("quantization_noise: the targets have no area")
+    return float(np.sqrt(days * num / den))
 
 
 def targets_from_labels(label_image: Any, labels: Mapping[str, int],

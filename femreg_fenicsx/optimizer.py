@@ -958,13 +958,15 @@ def valley_warnings(rf: ReducedFunctional, prof: ProfiledLnE, lnE_std: dict[str,
                     tol: float) -> list[str]:
     """An E whose profiled Gauss–Newton step (the forces following: a force basis's joint
     model, or nodal forces under their prior, :meth:`ReducedFunctional.profiled_nodal`) is
-    still above ``tol`` and a tenth of its standard deviation sits in a valley where E and
+    still above 100 ``tol`` and a tenth of its standard deviation sits in a valley where E and
     the forces trade off: the F-fixed stopping rule called it converged, but E would still
     move. Not collective (the same inputs on every rank)."""
     out = []
     for name, step in zip(rf.E_names, prof.step):
         std = lnE_std[name]
-        if abs(step) > max(tol, 0.1 * std):
+        # a step below 100× the stopping tolerance (0.1 % of E by default) is negligible
+        # whatever the std: on exact targets the std is tiny and any leftover would count
+        if abs(step) > max(100.0 * tol, 0.1 * std):
             what, fix = (("the nodal forces", "a smooth force basis, force_basis="
                           "'laplace-beltrami' or 'polynomial', determines E better")
                          if prof.nodal else

@@ -272,6 +272,7 @@ class _NodalJacobian:
         g3[rf._fixed_owned] = 0.0
         g = fp.adjoint_rhs(garr)
         lam = fp.adjoint(g)
+        rf.n_adjoint += 1
         g.destroy()
         out = self.dtn.apply(rf.project_forces(fp.force_gradient(lam)))
         lam.destroy()

@@ -621,6 +621,7 @@ def test_one_rank_fault_under_mpirun(case, shared_tmp):
         from femreg_fenicsx.experiments import synthetic_targets
         from femreg_fenicsx.forward import ForwardProblem
         from femreg_fenicsx.misfit import DistanceMap
+        from pathlib import Path
         from femreg_fenicsx.reduced import ReducedFunctional
         md = meshmod.load({str(case['msh'])!r}, MPI.COMM_WORLD)
         scene = meshmod.two_spheres_scene(E_inner=100.0, mesh_size={H})
@@ -634,8 +635,11 @@ def test_one_rank_fault_under_mpirun(case, shared_tmp):
         try:
             rf(rf.join([100.0], np.zeros(rf.n_F)))
         except TargetError as e:
-            print("rank", MPI.COMM_WORLD.rank, "raised:", str(e)[:60], flush=True)
+            # one file per rank: two ranks' prints can interleave within a line of stdout
+            Path(f"raised_{{MPI.COMM_WORLD.rank}}.txt").write_text(str(e))
     """))
+    for k in range(2):
+        (shared_tmp / f"raised_{k}.txt").unlink(missing_ok=True)
     launcher = mpi_launcher()
     env = _child_env()
     try:
@@ -644,7 +648,10 @@ def test_one_rank_fault_under_mpirun(case, shared_tmp):
     except subprocess.TimeoutExpired:
         pytest.fail("a one-rank distance-map fault hung mpirun -n 2")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert r.stdout.count("raised: distance map 'outer_surface'") == 2, r.stdout
+    for k in range(2):  # every rank raised the same error
+        f = shared_tmp / f"raised_{k}.txt"
+        assert f.is_file(), (k, r.stdout[-2000:])
+        assert f.read_text().startswith("distance map 'outer_surface'"), f.read_text()
 
 
 # --- kills at several points, then --resume -------------------------------------------------------

@@ -224,10 +224,10 @@ class EstimationResult:
     discretization_check: dict[str, Any] | None = None
     #: the parameter controls at the end, ``{"nu[core]": value}`` (empty: none asked for)
     parameters: dict[str, float] = dataclasses.field(default_factory=dict)
-    #: their linearized standard deviations, forces profiled out (a force basis only)
+    #: their linearized standard deviations, forces profiled out (nodal forces: under their prior)
     parameter_std: dict[str, float] | None = None
     #: correlations between the material controls ("ln E[name]", "nu[core]", ...) above
-    #: ``CORRELATION_LIMIT`` in size, forces profiled out (a force basis only)
+    #: ``CORRELATION_LIMIT`` in size, forces profiled out (nodal forces: under their prior)
     correlations: dict[str, float] | None = None
 
     @property

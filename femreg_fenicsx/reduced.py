@@ -215,14 +215,8 @@ class _NodalJacobian:
         self.ev = ev = rf.evaluate(x)
         self.fp = fp = rf.fp
         self.E, _ = rf.split(x)
-        uarr = fp.vertex_values(ev.u).reshape(-1, 3)
-        self._n_arr = uarr.size
-        self._jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks],
-                                             rf.targets[name])
-                     for name, nodes in fp.surfaces.items()}
-        self.r_cur = np.concatenate([residuals(nodes.local_coords() + uarr[nodes.blocks],
-                                               rf.targets[name])[0].ravel()
-                                     for name, nodes in fp.surfaces.items()])
+        self._n_arr = fp.vertex_values(ev.u).size
+        self._jac, self.r_cur = rf._linearization(ev)
         self._Q: list[np.ndarray] = []  # orthonormal rigid columns
         for mode in rf._R:
             q = self.to_res(mode)
@@ -701,15 +695,29 @@ class ReducedFunctional:
         g = scales * grad
         return np.where(curv > 0, np.abs(g) / np.where(curv > 0, curv, 1.0), np.inf)
 
+    def _linearization(self, ev: Evaluation, with_residuals: bool = True
+                       ) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """(Gauss–Newton Jacobian ∂d/∂p per moving surface (n, 3, 3), and with
+        ``with_residuals`` the residual vectors d of this rank's moving vertices,
+        concatenated) at the evaluation ``ev``. Not collective."""
+        uarr = self.fp.vertex_values(ev.u).reshape(-1, 3)
+        jac, r = {}, []
+        for name, nodes in self.fp.surfaces.items():
+            P = nodes.local_coords() + uarr[nodes.blocks]
+            jac[name] = residual_jacobian(P, self.targets[name])
+            if with_residuals:
+                r.append(residuals(P, self.targets[name])[0].ravel())
+        if not with_residuals:
+            return jac, None
+        return jac, np.concatenate(r) if r else np.zeros(0)
+
     def _gn_curvatures(self, x: np.ndarray, directions: list[tuple[str, int, float]]
                        ) -> np.ndarray:
         """Σ_v |(∂d/∂p) ∂u_v/∂(s θ_j)|² for each (parameter θ, subdomain j, scale s), one
         re-solve each on the kept factorization. Collective."""
         ev = self.evaluate(x)
         fp = self.fp
-        uarr = fp.vertex_values(ev.u).reshape(-1, 3)
-        jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks],
-                                       self.targets[name]) for name, nodes in fp.surfaces.items()}
+        jac, _ = self._linearization(ev, with_residuals=False)
         curv = np.zeros(len(directions))
         y = fp.K.createVecLeft()
         for k, (name, j, scale) in enumerate(directions):
@@ -746,14 +754,8 @@ class ReducedFunctional:
         fp = self.fp
         E, _ = self.split(x)
         D = np.asarray(force_directions, dtype=float).reshape(self.n_F, -1)
-        uarr = fp.vertex_values(ev.u).reshape(-1, 3)
-        jac = {name: residual_jacobian(nodes.local_coords() + uarr[nodes.blocks],
-                                       self.targets[name])
-               for name, nodes in fp.surfaces.items()}
+        jac, r = self._linearization(ev)
         cols: list[np.ndarray] = []  # this rank's rows of J, one column per variable
-        r = np.concatenate([residuals(nodes.local_coords() + uarr[nodes.blocks],
-                                      self.targets[name])[0].ravel()
-                            for name, nodes in fp.surfaces.items()])
 
         def add_column(du: PETSc.Vec) -> None:
             darr = fp.vertex_values(du).reshape(-1, 3)

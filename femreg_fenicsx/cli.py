@@ -390,14 +390,10 @@ def cmd_estimate(args: argparse.Namespace) -> int:
                .smoothed(smooth) for name, path in files.items()}
     if args.target_labels:
         targets = _label_targets(args, scene, labels, smooth)
-        if opts.noise is None and args.target_from != "distance-map":
-            from femreg_fenicsx.collective import on_rank0  # noqa: PLC0415
-            from femreg_fenicsx.imaging import segment  # noqa: PLC0415
+        if args.target_from != "distance-map":
+            from femreg_fenicsx.clinical import with_quantization_noise  # noqa: PLC0415
 
-            # the standard deviations for the segmentations' voxel quantization (both days)
-            opts = dataclasses.replace(opts, noise=on_rank0(
-                MPI.COMM_WORLD, "the targets' quantization noise", segment.quantization_noise,
-                args.target_labels, targets), noise_label="voxel quantization")
+            opts = with_quantization_noise(opts, args.target_labels, targets)
     md = meshmod.for_scene(scene, comm)
     if args.synthetic_inward is not None:
         scene.with_E(true_E)  # validates the names

@@ -417,6 +417,21 @@ def image_products(out: Path, rf: Any, x: np.ndarray, *, moving_image: Any = Non
 
 # --- labels in → registration out ----------------------------------------------------------
 
+def with_quantization_noise(options: Any, label_image: Any, targets: Mapping[str, Any],
+                            comm: MPI.Comm = MPI.COMM_WORLD) -> Any:
+    """``options`` (EstimateOptions) with, when it gives no noise level, the voxel
+    quantization of both days' segmentations as the noise level of the reported standard
+    deviations (:func:`femreg_fenicsx.imaging.segment.quantization_noise` of the label
+    image the ``targets`` came from). Collective."""
+    from femreg_fenicsx.imaging import segment  # noqa: PLC0415
+
+    if options.noise is not None:
+        return options
+    sigma = on_rank0(comm, "the targets' quantization noise", segment.quantization_noise,
+                     label_image, targets)
+    return dataclasses.replace(options, noise=sigma, noise_label="voxel quantization")
+
+
 def register_labels(out: Path, *, planning_labels: Path | str, treatment_labels: Path | str,
                     labels: Mapping[str, int] | None = None, comm: MPI.Comm = MPI.COMM_WORLD,
                     options: Any = None, organ_size: float = 0.25, far_size: float = 1.5,
@@ -469,11 +484,7 @@ def register_labels(out: Path, *, planning_labels: Path | str, treatment_labels:
         names = [b.name for b in scene.moving_boundaries]
         targets = on_rank0(comm, "the treatment-day targets", segment.targets_from_labels,
                            treatment_labels, labels, names, enclosed=enclosed)
-        if options.noise is None:  # the segmentations' voxel quantization, both days
-            options = dataclasses.replace(
-                options, noise=on_rank0(comm, "the targets' quantization noise",
-                                        segment.quantization_noise, treatment_labels, targets),
-                noise_label="voxel quantization")
+        options = with_quantization_noise(options, treatment_labels, targets, comm)
     with timer.stage("estimation", "estimating E and the forces"):
         fp = forward_problem(scene, md, reuse="krylov")
         rf = ReducedFunctional(fp, targets)

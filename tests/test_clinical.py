@@ -161,6 +161,8 @@ def test_labels_in_cli_on_a_small_scene(shared_tmp, capsys):
     assert code in (0, 3), text
     result = json.loads((out / "result.json").read_text())
     assert result["options"]["noise_fraction"] == 0.1  # the default with label targets
+    # the stds' noise level: the labels' voxel quantization (no --noise-level given)
+    assert result["noise_source"] == "voxel quantization" and result["noise_level"] > 0, result
     sac = result["surfaces"]
     for name in ("sac", "sac_cavity"):
         assert sac["after"][name]["rms"] < 0.7 * sac["before"][name]["rms"], sac

@@ -5,8 +5,9 @@
 # What a DOLFINx test environment needs on Debian (host and chroot alike).
 # python3-venv and python3-setuptools: the venv and an offline (--no-build-isolation)
 # editable install of femreg_fenicsx, in the host's .venv and in the chroot's venv alike.
+# python3-pytest-xdist: the serial test stage runs on one worker per core (scripts/run-tests.sh).
 FEMREG_RUNTIME_PKGS=(
-    python3-dolfinx-real python3-gmsh python3-scipy python3-pytest
+    python3-dolfinx-real python3-gmsh python3-scipy python3-pytest python3-pytest-xdist
     libopenblas0-pthread python3-matplotlib python3-meshio python3-venv python3-setuptools
 )
 # Host packages of `make run` / `make test` (the chroot builder, mmdebstrap, is installed only
@@ -24,7 +25,7 @@ FEMREG_RUFF_SPEC="${FEMREG_RUFF_SPEC:-ruff==0.17.7}"
 # tests skip, saying which package is missing.
 FEMREG_IMAGING_PIP=(vtk SimpleITK scikit-image nibabel)
 # PyPI packages of the wheel stack (scripts/setup-wheel.sh).
-FEMREG_WHEEL_PIP=(dolfinx-solver-real gmsh scipy pytest matplotlib meshio libigl "${FEMREG_IMAGING_PIP[@]}")
+FEMREG_WHEEL_PIP=(dolfinx-solver-real gmsh scipy pytest pytest-xdist matplotlib meshio libigl "${FEMREG_IMAGING_PIP[@]}")
 # Optional PyPI packages for the Debian venvs (host and chroot), installed under the
 # Debian-pinned constraints (libigl: AABB-tree closest points; without it femreg_fenicsx uses
 # its exact scipy fallback). A failure to install one is logged, not fatal.

@@ -5,7 +5,9 @@
 #     ENV:   debian  Debian's DOLFINx in .venv (/usr/bin/python3 based), Debian's OpenMPI mpirun
 #            wheel   PyPI's dolfinx-solver-real in .venv-wheel, the venv's own MPICH mpiexec
 #            chroot  the other Debian release in /var/cache/femreg/chroot-SUITE, its own mpirun
-#     STAGE: serial  PY -m pytest tests -q
+#     STAGE: serial  PY -m pytest tests -q, on one pytest-xdist worker per core (at most 4;
+#                    --dist loadfile: a test file's module fixtures are built once) with one
+#                    BLAS thread per worker; plain pytest when xdist is missing
 #            mpi     MPIRUN -n 2 PY -m pytest tests -q -m "not serial" -p no:cacheprovider
 #                    with one BLAS thread per rank (OPENBLAS_NUM_THREADS=OMP_NUM_THREADS=1:
 #                    Open MPI 5 with --oversubscribe binds no cores, and two OpenBLAS threads
@@ -20,6 +22,7 @@
 #   FEMREG_SLOW=1             also run tests marked slow (the tests read it)
 #   FEMREG_NP=2               rank count of the mpi stage
 #   FEMREG_TEST_TIMEOUT=2700  seconds per pytest command before it is killed (a hung MPI run)
+#   FEMREG_TEST_WORKERS=N     serial-stage workers (default: the cores, at most 4; 1 = no xdist)
 #   FEMREG_PHANTOM_NOTEBOOK=0 skip the phantom notebook test (5-15 min; .ci/run sets it for the
 #                             wheel and chroot envs)
 #   FEMREG_ALLOW_NO_TESTS=1   accept pytest exit 5 ("no tests collected/selected"); by default
@@ -94,12 +97,27 @@ run_stage() {  # run_stage NAME CMD...
 trap 'log "[$ENV_NAME] interrupted"; exit 130' INT
 trap 'log "[$ENV_NAME] terminated"; exit 143' TERM
 
+# The serial stage's workers: pytest-xdist, one process per core, each with one BLAS thread.
+serial_cmd() {
+    local n="${FEMREG_TEST_WORKERS:-}"
+    if [ -z "$n" ]; then n="$(nproc)"; [ "$n" -le 4 ] || n=4; fi
+    SERIAL=("${PY[@]}" -m pytest tests -q)
+    if [ "$n" -gt 1 ]; then
+        if "${WRAP[@]}" "${PY[@]}" -c 'import xdist' 2>/dev/null; then
+            SERIAL=("${BLAS_ENV[@]}" "${SERIAL[@]}" -n "$n" --dist loadfile)
+        else
+            log "[$ENV_NAME/serial] pytest-xdist is not installed: one process (the setup script installs it)"
+        fi
+    fi
+}
+
 failed=()
 for stage in "$@"; do
     case "$stage" in
         serial)
+            serial_cmd
             run_stage serial "${WRAP[@]}" timeout --foreground -k 30 "$TIMEOUT" \
-                "${PY[@]}" -m pytest tests -q || failed+=(serial) ;;
+                "${SERIAL[@]}" || failed+=(serial) ;;
         mpi)
             # mpirun/mpiexec exit non-zero when any rank does, so a failure on rank 1 alone fails too.
             run_stage mpi "${WRAP[@]}" timeout --foreground -k 30 "$TIMEOUT" \

@@ -27,6 +27,11 @@ from femreg_fenicsx import mesh as meshmod
 
 REPO = Path(__file__).resolve().parents[1]
 SLOW = os.environ.get("FEMREG_SLOW", "") not in ("", "0")
+# Test files by serial duration, longest first (measured on 0.5.2; only the order of the
+# parallel serial stage depends on it, never a result).
+LONG_FILES_FIRST = ("test_notebooks.py", "test_discretization.py", "test_estimate.py",
+                    "test_bad_input.py", "test_resume.py", "test_verification.py",
+                    "test_controls.py", "test_cli.py", "test_compare.py", "test_nonlinear.py")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -36,6 +41,11 @@ def pytest_collection_modifyitems(config, items):
 
     The decisions are the same on every rank, so all ranks run the same tests in order.
     """
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # pytest-xdist (--dist loadfile) hands the files out in collection order: the longest
+        # first, so that no worker starts a long file at the end while the others idle.
+        rank = {name: i for i, name in enumerate(LONG_FILES_FIRST)}
+        items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
     size = MPI.COMM_WORLD.size
     skip_slow = pytest.mark.skip(reason="slow: set FEMREG_SLOW=1 to run")
     skip_serial = pytest.mark.skip(reason=f"serial: runs on one rank only (COMM_WORLD has {size})")

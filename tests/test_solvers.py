@@ -90,3 +90,30 @@ def test_prescribed_from_node_array(box):
     assert np.linalg.norm(r1 - r2) <= 1e-10 * np.linalg.norm(r1)
     with pytest.raises(LoadError, match="expected shape"):
         fp.solve_prescribed({"top_face": values[:-1]})
+
+
+@pytest.mark.parametrize("rtol", [1e-12, 1e-6])
+def test_estimate_with_cg_gamg_gives_the_direct_E(sphere_mesh, rtol):
+    """A Table 1 case (true 100 from 200, same-mesh targets) estimated with CG + GAMG in every
+    solve (forward, adjoint, Dirichlet-to-Neumann, initial forces) converges to MUMPS's E, also
+    with a Krylov tolerance of 1e-6 (inexact solves, hence inexact gradients: L-BFGS-B must
+    not stall on them). Measured on 0.5.2: 38 iterations each; E 3.6e-12 (rtol 1e-12),
+    6.5e-7 (1e-8) and 5e-6 (1e-6, 37 iterations) from MUMPS's."""
+    from femreg_fenicsx.experiments import synthetic_targets
+    from femreg_fenicsx.optimizer import EstimateOptions, estimate
+    from femreg_fenicsx.reduced import ReducedFunctional
+
+    md = sphere_mesh(0.8)
+    scene = meshmod.two_spheres_scene(E_inner=200.0, mesh_size=0.8)
+    targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75)
+    res = {}
+    for solver, opts in (("mumps", None), ("cg-gamg", {"ksp_rtol": rtol})):
+        fp = ForwardProblem(scene, md, solver=solver, petsc_options=opts,
+                            options_prefix=f"t_est_{solver.replace('-', '_')}_")
+        res[solver] = estimate(ReducedFunctional(fp, targets), EstimateOptions())
+        fp.destroy()
+    d, c = res["mumps"], res["cg-gamg"]
+    assert d.reason == "converged" and c.reason == "converged", (d.reason, c.reason)
+    assert abs(d.E["inner"] / 100.0 - 1) < 1e-3, d.E
+    assert abs(c.E["inner"] / d.E["inner"] - 1) < (1e-9 if rtol < 1e-10 else 1e-4), (c.E, d.E)
+    assert abs(c.iterations - d.iterations) <= 3, (c.iterations, d.iterations)

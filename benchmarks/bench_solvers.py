@@ -10,8 +10,9 @@ right-hand side (median of 2), a new E (refactorization / preconditioner rebuild
 Krylov iterations, peak resident memory, MUMPS's own memory estimate, and the radial
 displacement error against the analytic composite sphere (the same for every solver to the
 solver tolerance: the discretization error, here to show that no solver loses accuracy).
-Direct solvers are skipped above ``--max-direct-dofs`` (memory), every run above
-``--timeout`` seconds is killed and reported so.
+Direct solvers are skipped above ``--max-direct-dofs`` (memory); a solver whose allocation
+fails (MUMPS INFOG(1) = -13) is reported as not fitting; a run above ``--timeout`` seconds is
+killed and reported so (exit status 1, as for any other failure).
 
 Writes ``<out>/solvers_<env>.json``, ``.md`` and ``.png`` (time and memory against dofs).
 
@@ -59,6 +60,7 @@ def worker(h: float, solver: str, msh: str) -> dict:
     fp = ForwardProblem(scene, md, solver=solver)
     rec["assemble_s"] = time.perf_counter() - t0
     rec["dofs"] = fp.dofs
+    print(f"DOFS {fp.dofs}", flush=True)  # known to the parent even if the setup fails
     f = fp.pressure_forces(1.0)
     rec["setup_s"] = fp.factorize()
     t0 = time.perf_counter()
@@ -217,7 +219,14 @@ def main(argv: list[str] | None = None) -> int:
                     line = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
                     if r.returncode != 0 or not line:
                         tail = (r.stderr.strip().splitlines() or ["?"])[-1]
-                        rec = {"h": h, "solver": s, "error": f"failed: {tail[:160]}"}
+                        # MUMPS's INFOG(1) = -13 (or -9): an allocation it could not get
+                        nomem = any(f"INFOG(1)={c}" in tail for c in (-13, -9)) or \
+                            "MemoryError" in tail
+                        why = "does not fit in memory" if nomem else "failed"
+                        rec = {"h": h, "solver": s, "error": f"{why}: {tail[:160]}"}
+                        known = [ln for ln in r.stdout.splitlines() if ln.startswith("DOFS ")]
+                        if known:
+                            rec["dofs"] = dofs = int(known[-1].split()[1])
                     else:
                         rec = json.loads(line[-1][7:])
                         dofs = rec["dofs"]
@@ -230,8 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     write_results(args.out / f"solvers_{env}", res, markdown, plot)
-    return 0 if all("error" not in r or r["error"].startswith("skipped") for r in res["runs"]) \
-        else 1
+    # a solver that does not fit at a size is a result, not a failure of the benchmark
+    return 0 if all("error" not in r or r["error"].startswith(("skipped", "does not fit"))
+                    for r in res["runs"]) else 1
 
 
 if __name__ == "__main__":

@@ -184,10 +184,13 @@ def _write_report(out: Path, state: dict) -> None:
     (out / "report.json.tmp").write_text(json.dumps(state, indent=1))
     (out / "report.json.tmp").replace(out / "report.json")
     dirty = {True: " (uncommitted changes)", None: " (no git: changes unknown)"}
+    commits = {r["commit"] for r in state["benches"].values() if "commit" in r}
     lines = [f"# Benchmark report ({'quick' if state['quick'] else 'full'})", "",
              f"Commit {state['commit']}"
              f"{dirty.get(state['dirty'], '')}, "
-             f"started {state['started']}.", "", state["machine"], "",
+             f"started {state['started']}."
+             + (f" Resumed: the benchmarks ran at commits {', '.join(sorted(commits))}."
+                if len(commits) > 1 else ""), "", state["machine"], "",
              "Times are wall-clock seconds of each benchmark's whole process on this machine at "
              "the time (other jobs included); each benchmark's own table gives its ratios, "
              "measured within one run.", "",
@@ -267,8 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     failed = 0
     for b in selected:
         done = state["benches"].get(b.name)
-        if done and done["status"] in ("ok", "skipped"):
-            print(f"== {b.name}: kept from the earlier run ({done['status']})", flush=True)
+        if done and done["status"] == "ok":
+            print(f"== {b.name}: kept from the earlier run (commit {done.get('commit')})",
+                  flush=True)
             continue
         if args.quick and b.quick is None:
             state["benches"][b.name] = {"status": "skipped (full only)"}
@@ -318,6 +322,7 @@ def main(argv: list[str] | None = None) -> int:
         shown = [c.replace(f"{REPO}/", "") for c in cmd[:-2]] + ["--out", "OUT"]
         state["benches"][b.name] = {
             "status": status, "seconds": seconds, "files": files, "command": shlex.join(shown),
+            "commit": commit,
             "blas_threads": env.get("OPENBLAS_NUM_THREADS", "default")}
         _write_report(out, state)
         print(f"   {status} in {seconds} s", flush=True)

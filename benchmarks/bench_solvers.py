@@ -41,12 +41,22 @@ HERE = Path(__file__).resolve().parent
 DEFAULT_SIZES = (0.22, 0.16, 0.11)
 QUICK_SIZES = (0.6,)
 SOLVERS = ("mumps", "mumps-cholesky", "cg-gamg", "cg-hypre")
-E_INNER, NU_INNER, E_OUTER, NU_OUTER = 100.0, 0.40, 10.0, 0.35
 
 
 def worker(h: float, solver: str, msh: str) -> dict:
-    """One solver on one mesh (this process only)."""
+    """One solver on one mesh (this process only): bench_forward's scene, load, random
+    right-hand sides and error measure."""
     from mpi4py import MPI  # noqa: PLC0415
+
+    from bench_forward import (  # noqa: PLC0415
+        E_INNER,
+        E_OUTER,
+        NU_INNER,
+        NU_OUTER,
+        PRESSURE,
+        radial_errors,
+        random_load,
+    )
 
     from femreg_fenicsx import CompositeSphere, ForwardProblem  # noqa: PLC0415
     from femreg_fenicsx import mesh as meshmod  # noqa: PLC0415
@@ -61,27 +71,21 @@ def worker(h: float, solver: str, msh: str) -> dict:
     rec["assemble_s"] = time.perf_counter() - t0
     rec["dofs"] = fp.dofs
     print(f"DOFS {fp.dofs}", flush=True)  # known to the parent even if the setup fails
-    f = fp.pressure_forces(1.0)
+    f = fp.pressure_forces(PRESSURE)
     rec["setup_s"] = fp.factorize()
     t0 = time.perf_counter()
     u = fp.solve_forces(f)
     rec["first_solve_s"] = time.perf_counter() - t0
     rec["iterations"] = int(fp.ksp.getIterationNumber())
-    exact = CompositeSphere(E_INNER, NU_INNER, E_OUTER, NU_OUTER, pressure=1.0)
-    err = []
-    for name in ("inner_surface", "outer_surface"):
-        s = fp.surfaces[name]
-        r = np.linalg.norm(s.coords, axis=1)
-        ur = np.sum(fp.surface_displacement(u, name) * (s.coords / r[:, None]), axis=1)
-        e = ur - exact.radial_displacement(r)
-        err.append(float(np.sqrt(np.mean(e ** 2)) / abs(exact.radial_displacement(r.mean()))))
-    rec["rel_rms_err_inner"], rec["rel_rms_err_outer"] = err
+    errors = radial_errors(fp, u, CompositeSphere(E_INNER, NU_INNER, E_OUTER, NU_OUTER,
+                                                  pressure=PRESSURE))
+    rec["rel_rms_err_inner"] = errors["inner_surface"]["rel_rms_err"]
+    rec["rel_rms_err_outer"] = errors["outer_surface"]["rel_rms_err"]
     rec["u_norm"] = float(u.norm())
     u.destroy()
     ts = []
     for seed in (0, 1):
-        b = fp.force_vector(np.random.default_rng(seed).standard_normal(fp.n_force_controls))
-        fp.project_rigid(b)
+        b = random_load(fp, seed)
         t0 = time.perf_counter()
         x = fp.solve(b)
         ts.append(time.perf_counter() - t0)

@@ -10,7 +10,9 @@ import pytest
 
 from femreg_fenicsx import ForwardProblem, LoadError
 from femreg_fenicsx import mesh as meshmod
-from femreg_fenicsx.experiments import inward_radial
+from femreg_fenicsx.experiments import inward_radial, synthetic_targets
+from femreg_fenicsx.optimizer import EstimateOptions, estimate
+from femreg_fenicsx.reduced import ReducedFunctional
 
 
 @pytest.fixture(scope="module")
@@ -99,10 +101,6 @@ def test_estimate_with_cg_gamg_gives_the_direct_E(sphere_mesh, rtol):
     with a Krylov tolerance of 1e-6 (inexact solves, hence inexact gradients: L-BFGS-B must
     not stall on them). Measured on 0.5.2: 38 iterations each; E 3.6e-12 (rtol 1e-12),
     6.5e-7 (1e-8) and 5e-6 (1e-6, 37 iterations) from MUMPS's."""
-    from femreg_fenicsx.experiments import synthetic_targets
-    from femreg_fenicsx.optimizer import EstimateOptions, estimate
-    from femreg_fenicsx.reduced import ReducedFunctional
-
     md = sphere_mesh(0.8)
     scene = meshmod.two_spheres_scene(E_inner=200.0, mesh_size=0.8)
     targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75)

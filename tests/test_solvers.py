@@ -102,8 +102,9 @@ def test_estimate_with_cg_gamg_gives_the_direct_E(sphere_mesh, rtol):
     not stall on them). Measured on 0.5.2: 38 iterations each; E 3.6e-12 (rtol 1e-12) and
     6.5e-7 (1e-8) from MUMPS's serially, within 4e-8 on 2 ranks (three runs). At rtol 1e-6 it
     still converges (E within 4.2e-5) but where it stops is not reproducible on 2 ranks
-    (37 or 30 iterations in three runs: GAMG's parallel setup differs between runs), so
-    that tolerance is not tested here."""
+    (37 or 30 iterations in three runs; 2-rank runs are not bitwise reproducible — even
+    MUMPS's E differs by ~1e-12 between them — and at 1e-6 that is enough to move the stop;
+    which part of the stack varies was not traced), so that tolerance is not tested here."""
     md = sphere_mesh(0.8)
     scene = meshmod.two_spheres_scene(E_inner=200.0, mesh_size=0.8)
     targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75)

@@ -269,7 +269,7 @@ def _options(args: argparse.Namespace) -> Any:
 
     return EstimateOptions(mode=args.mode, stopping=args.stopping, variables=args.variables,
                            max_iterations=args.max_iterations, two_trial=args.two_trial,
-                           block_iterations=args.block_iterations,
+                           block_iterations=args.block_iterations, hold=args.hold,
                            force_basis=args.force_basis, force_degree=args.force_degree,
                            force_modes=args.force_modes, noise=args.noise_level,
                            noise_fraction=_noise_fraction(args))
@@ -766,9 +766,13 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                         "displacements (scaled, default), or E and nodal forces as they are "
                         "(raw: the paper's alternation)")
     p.add_argument("--max-iterations", type=int, default=300)
-    p.add_argument("--block-iterations", type=int, default=2,
+    p.add_argument("--block-iterations", type=int, default=3,
                    help="L-BFGS-B iterations per F or E block of --mode alternating "
-                        "(default 2, measured; the paper: 5)")
+                        "(default 3, measured; the paper: 5)")
+    p.add_argument("--hold", default="displacement", choices=["displacement", "forces"],
+                   help="what the E block of --mode alternating holds: the force-node "
+                        "displacements (default; the forces follow E through the "
+                        "Dirichlet-to-Neumann map) or the nodal forces (the paper's)")
     p.add_argument("--two-trial", action="store_true", help="the paper's two-trial scheme")
     p.add_argument("--reuse", default=None, choices=["refactor", "krylov"],
                    help="after an E change: CG preconditioned by the kept factorization of the "

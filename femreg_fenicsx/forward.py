@@ -1320,6 +1320,7 @@ class DirichletToNeumann:
         self._w = self.K0.createVecLeft()
         self._r = self.K0.createVecLeft()
         self._u = self.K0.createVecLeft()
+        self._last_w: np.ndarray | None = None  # the w of the last apply (self._u solves it)
 
     def apply(self, w: np.ndarray) -> np.ndarray:
         """f = D w for a global force-node displacement vector w (3 N_force,)."""
@@ -1328,6 +1329,7 @@ class DirichletToNeumann:
         if w.shape != (fp.n_force_controls,):
             raise LoadError(f"force-node displacement: expected shape ({fp.n_force_controls},),"
                             f" got {w.shape}")
+        self._last_w = w.copy()
         arr = np.zeros(3 * fp.V.dofmap.index_map.size_local)
         fp.forces.scatter_into(arr, w.reshape(-1, 3))
         fp.disc.from_vertices(arr, self._u)
@@ -1344,6 +1346,32 @@ class DirichletToNeumann:
         self.solve(b, self._u)
         fp.check_residual(self.KD, self._u, b, "Dirichlet-to-Neumann solve")
         self.K0.mult(self._u, self._r)
+        return fp.reaction_forces(self._r)
+
+    def derivative(self, j: int, name: str = "E", *, du: PETSc.Vec | None = None
+                   ) -> np.ndarray:
+        """∂(D w)/∂θ_j for the w of the last :meth:`apply` (θ = E by default, or another
+        parameter of the law), the forward problem at E₀: with u the held-force-dof solution
+        of that apply, y = (∂K/∂θ_j) u and δu = KD⁻¹(−y, zero on the force dofs), the change
+        of the reaction y + K₀ δu. ``du``: also receives δu, the displacement change at the
+        held force nodes (∂u/∂θ_j with w held). One triangular solve. Collective."""
+        fp = self.fp
+        if not np.array_equal(fp.E, self.E0):
+            raise SolverError("DirichletToNeumann.derivative needs the forward problem at "
+                              f"E0 = {self.E0}, it is at {fp.E}")
+        y = fp.dK_u(j, self._u, name=name)
+        b = y.copy()
+        b.scale(-1.0)
+        arr_b = b.getArray()
+        arr_b[self._rows] = 0.0
+        b.stateIncrease()
+        out = du
+        du = self.K0.createVecLeft() if out is None else out
+        self.solve(b, du)
+        fp.check_residual(self.KD, du, b, "Dirichlet-to-Neumann derivative solve")
+        self.K0.multAdd(du, y, self._r)  # r = K0 du + y
+        for v in (y, b) if out is not None else (y, b, du):
+            v.destroy()
         return fp.reaction_forces(self._r)
 
     def solve(self, b: PETSc.Vec, x: PETSc.Vec) -> PETSc.Vec:

@@ -5,9 +5,14 @@ Two modes over the :class:`~femreg_fenicsx.reduced.ReducedFunctional`:
 * ``"joint"`` (default): both blocks at once in scaled variables z = [ln E, f / s], with s
   the RMS of the initial forces. This removes the ~1000× gap between |∂Φ/∂E| and |∂Φ/∂F|
   that motivated the paper's alternation.
-* ``"alternating"`` (the paper's): an F block then an E block, ``block_iterations`` L-BFGS-B
-  iterations each (default 2; the paper's 5 measured slower and less accurate), repeated,
-  in the same scaled variables (``variables="raw"``: the paper's E and nodal forces).
+* ``"alternating"`` (the paper's): E and F blocks, ``block_iterations`` L-BFGS-B iterations
+  each (default 3, measured), repeated, in the same scaled variables (``variables="raw"``:
+  the paper's E and nodal forces). With ``hold="displacement"`` (default) the E block holds
+  the force-node displacements rather than the forces (:class:`_HeldDisplacements`: the
+  forces follow E through the Dirichlet-to-Neumann map, the gradient is the total one),
+  comes first, and ends once E's Gauss–Newton step with the nodes held is below
+  ``lnE_step_tol``; the run stops only in an F block, when that step and the force step are
+  below their tolerances. ``hold="forces"``: the paper's (F first, forces held).
 
 Initial forces follow the paper's section 3.5: each force node is moved onto its target by
 the distance field (a Dirichlet condition), the problem is solved with the initial E, and the
@@ -86,9 +91,17 @@ class EstimateOptions:
     """Settings of :func:`estimate` (validated on construction)."""
 
     mode: str = "joint"
-    #: L-BFGS-B iterations per block of the alternating mode: 2, measured (Table 1 at mesh
-    #: size 0.6 in scaled variables: 312 iterations, worst +0.24 %; with 5: 843, +0.39 %)
-    block_iterations: int = 2
+    #: L-BFGS-B iterations per block of the alternating mode: 3, measured (Table 1 at mesh
+    #: size 0.6, holding displacements: 147 iterations, worst −0.028 %; on four cases 2: 126,
+    #: 3: 66, 5: 94, 8: 95; holding forces, 2: 312 iterations, worst +0.24 %)
+    block_iterations: int = 3
+    #: what the E block of the alternation holds fixed (scaled variables with displacement
+    #: force variables): ``"displacement"`` — the force-node displacements, the forces
+    #: following E through the Dirichlet-to-Neumann map at each E (one more factorization
+    #: per E), so an E step moves only what the held boundary does not fix — or
+    #: ``"forces"`` (the paper's: the nodal forces held, so an E step also moves the force
+    #: nodes off the targets the F block put them on)
+    hold: str = "displacement"
     max_iterations: int = 300
     two_trial: bool = False
     stopping: str = "scaled"
@@ -124,6 +137,8 @@ class EstimateOptions:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise SceneError(f"mode = {self.mode!r}, expected one of {MODES}")
+        if self.hold not in ("displacement", "forces"):
+            raise SceneError(f"hold = {self.hold!r}, expected 'displacement' or 'forces'")
         if self.stopping not in STOPPING:
             raise SceneError(f"stopping = {self.stopping!r}, expected one of {STOPPING}")
         if self.force_variables not in ("displacement", "force"):
@@ -644,8 +659,12 @@ class _Variables:
 
     def __init__(self, rf: ReducedFunctional, block: str, scaled: bool, s_f: float,
                  s_c: float, dtn: DirichletToNeumann | None = None,
-                 basis: np.ndarray | None = None, s_theta: np.ndarray | None = None) -> None:
+                 basis: np.ndarray | None = None, s_theta: np.ndarray | None = None,
+                 s_E: np.ndarray | None = None) -> None:
         self.rf, self.block, self.scaled, self.dtn = rf, block, scaled, dtn
+        # ln E in units of s_E (scaled only; 1 unless given: the alternation's E block puts
+        # its Gauss–Newton step at one unit, where L-BFGS-B's first step goes)
+        self.s_E = np.ones(rf.n_E) if s_E is None or not scaled else np.asarray(s_E, float)
         self.basis = basis if dtn is not None else None
         self.s_f, self.s_c = s_f, s_c
         self.s_theta = np.ones(rf.n_theta) if s_theta is None else np.asarray(s_theta, float)
@@ -665,7 +684,7 @@ class _Variables:
         rf, z = self.rf, np.zeros(self.size)
         if self.has_E:
             E = x[rf.E_slice]
-            z[self.zE] = np.log(E) if self.scaled else E
+            z[self.zE] = np.log(E) / self.s_E if self.scaled else E
         if self.has_F:
             f = x[rf.F_slice]
             w = self.dtn.displacement_of(f) if self.dtn is not None else f
@@ -685,7 +704,7 @@ class _Variables:
         rf, x = self.rf, x_base.copy()
         z = np.asarray(z, dtype=float)
         if self.has_E:
-            x[rf.E_slice] = np.exp(z[self.zE]) if self.scaled else z[self.zE]
+            x[rf.E_slice] = np.exp(z[self.zE] * self.s_E) if self.scaled else z[self.zE]
         if self.has_F:
             w = z[self.zF] * self.s_f if self.scaled else z[self.zF].copy()
             if self.basis is not None:
@@ -703,7 +722,7 @@ class _Variables:
         rf, g = self.rf, np.zeros(self.size)
         if self.has_E:
             gE = gx[rf.E_slice]
-            g[self.zE] = gE * x[rf.E_slice] if self.scaled else gE
+            g[self.zE] = gE * x[rf.E_slice] * self.s_E if self.scaled else gE
         if self.has_F:
             gF = gx[rf.F_slice]
             if self.dtn is not None:
@@ -723,9 +742,9 @@ class _Variables:
 
     def bounds(self, E_min: float, parameter_bounds: dict[str, tuple[float | None, float | None]]
                ) -> list[tuple[float | None, float | None]]:
-        lo = math.log(E_min) if self.scaled else E_min
-        out = [(lo, None)] * (self.zE.stop - self.zE.start) + \
-            [(None, None)] * (self.zT.start - self.zE.stop)
+        n_e = self.zE.stop - self.zE.start
+        lo = list(math.log(E_min) / self.s_E[:n_e]) if self.scaled else [E_min] * n_e
+        out = [(v, None) for v in lo] + [(None, None)] * (self.zT.start - self.zE.stop)
         if self.has_theta:
             for (name, _), s in zip(self.rf.theta, self.s_theta):
                 b = parameter_bounds.get(name, (None, None))
@@ -760,6 +779,102 @@ class _RememberingDtN:
 
     def destroy(self) -> None:
         self.dtn.destroy()
+
+
+class _DtNAtCurrent:
+    """The Dirichlet-to-Neumann map at the current (E, θ) of an alternating run that holds
+    force-node displacements: :meth:`at` moves the forward problem to x's E and θ and
+    rebuilds the map (one factorization of the constrained K) when either changed. Starts
+    with the trial's map; owns (and destroys) whichever it holds."""
+
+    def __init__(self, rf: ReducedFunctional, first: _RememberingDtN) -> None:
+        self.rf, self.cur = rf, first
+        self._key = self._now()
+
+    def _now(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.rf.fp.E.copy(), self.rf._current_theta().copy()
+
+    def at(self, x: np.ndarray) -> _RememberingDtN:
+        rf = self.rf
+        E, _ = rf.split(x)
+        if rf.n_theta:
+            rf.set_parameters(x[rf.theta_slice])
+        if not np.array_equal(E, rf.fp.E):
+            rf.fp.set_E(E)
+        key = self._now()
+        if not (np.array_equal(key[0], self._key[0]) and np.array_equal(key[1], self._key[1])):
+            self.cur.destroy()
+            self.cur = _RememberingDtN(rf.fp.dirichlet_to_neumann())
+            self._key = key
+        return self.cur
+
+    def destroy(self) -> None:
+        self.cur.destroy()
+
+
+class _HeldDisplacements:
+    """The E block of the alternation with the force-node displacements w held.
+
+    At block start w is the force-node displacement of x_base's solution; at any E (and θ)
+    the forces are f(E) = f_base + D(E) w − D(E_base) w, D the Dirichlet-to-Neumann map (so
+    f(E_base) = f_base exactly, and for P1 f(E) = D(E) w: the force nodes stay where the F
+    block left them). The gradient in E is the total one, ∂Φ/∂E + (∂f/∂E)ᵀ ∂Φ/∂f
+    (:func:`_held_gradient`).
+    """
+
+    def __init__(self, rf: ReducedFunctional, dtns: _DtNAtCurrent, x_base: np.ndarray) -> None:
+        self.rf, self.dtns = rf, dtns
+        self.w = rf.fp.restrict_to_forces(rf.evaluate(x_base).u)
+        self.f_base = x_base[rf.F_slice].copy()
+        self._base = np.concatenate([x_base[rf.E_slice], x_base[rf.theta_slice]])
+        self.f0 = dtns.at(x_base).apply(self.w)
+
+    def controls(self, x: np.ndarray) -> np.ndarray:
+        """x with its forces replaced by f(E, θ) of x's E and θ (exactly f_base at the
+        block's E and θ: a parallel solve need not repeat to the last bit). Collective."""
+        x = x.copy()
+        rf = self.rf
+        if np.array_equal(np.concatenate([x[rf.E_slice], x[rf.theta_slice]]), self._base):
+            x[rf.F_slice] = self.f_base
+        else:
+            x[rf.F_slice] = self.f_base + (self.dtns.at(x).apply(self.w) - self.f0)
+        return x
+
+
+def _held_gradient(rf: ReducedFunctional, dtn: DirichletToNeumann, x: np.ndarray,
+                   g: np.ndarray, *, steps: bool = False
+                   ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Φ's gradient in E and θ at x with the force-node displacements w of x's solution held
+    (the forces following through the Dirichlet-to-Neumann map ``dtn``, at x's E):
+    ∂Φ/∂θ_j + (∂f/∂θ_j)ᵀ ∂Φ/∂f with ∂f/∂θ_j from :meth:`DirichletToNeumann.derivative`, one
+    triangular solve each (g: the gradient at fixed forces). ``steps``: also the
+    Gauss–Newton steps of ln E_j with w held, |E_j ∂Φ/∂E_j| / Σ_v |(∂d/∂p) ∂u_v/∂ln E_j|²,
+    and those curvatures — how far E would still move once the force nodes stay where the
+    forces put them (the F-held step of :meth:`ReducedFunctional.lnE_gauss_newton_steps`
+    calls a valley where E and the forces trade off converged). Collective."""
+    w = rf.fp.restrict_to_forces(rf.evaluate(x).u)
+    if not np.array_equal(dtn._last_w, w):
+        dtn.apply(w)
+    g = g.copy()
+    gF = g[rf.F_slice]
+    E, _ = rf.split(x)
+    dus = []
+    for k, j in enumerate(rf._free):
+        du = dtn.K0.createVecLeft() if steps else None
+        g[rf.E_slice.start + k] += float(gF @ dtn.derivative(int(j), du=du))
+        if du is not None:
+            du.scale(float(E[j]))
+            dus.append(du)
+    for k, (name, j) in enumerate(rf.theta):
+        g[rf.theta_slice.start + k] += float(gF @ dtn.derivative(int(j), name))
+    if not steps:
+        return g
+    curv = rf.curvatures_along(x, dus)
+    for du in dus:
+        du.destroy()
+    gE = E[rf._free] * g[rf.E_slice]
+    st = np.where(curv > 0, np.abs(gE) / np.where(curv > 0, curv, 1.0), np.inf)
+    return g, st, curv
 
 
 # --- the driver -------------------------------------------------------------------------------
@@ -1002,9 +1117,11 @@ def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:
 def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
                dtn: DirichletToNeumann | None, s_f: float, s_len: float,
                basis: np.ndarray | None = None, s_theta: np.ndarray | None = None,
-               h_c: np.ndarray | None = None) -> bool:
+               h_c: np.ndarray | None = None, held: bool = False) -> bool:
     """The stopping rule (see the module docstring). ``h_c``: Gauss–Newton curvatures of the
-    rigid coefficients c (:func:`_rigid_curvatures`)."""
+    rigid coefficients c (:func:`_rigid_curvatures`). ``held``: judge ln E by its step with
+    the force-node displacements held (:func:`_held_gradient`; ``dtn`` at x's E) instead of
+    the forces (the alternation that holds displacements)."""
     gE, gF = g[rf.E_slice], g[rf.F_slice]
     f = x[rf.F_slice]
     sigma = rf.rms(x)  # σ̂ of the noise floors below
@@ -1019,6 +1136,8 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
         n_free = basis.shape[1] if basis is not None else rf.n_F
         f_floor = opts.noise_fraction * sigma * math.sqrt(n_free / max(rf.n_F, 1))
         f_ok = rf.n_F == 0 or np.sqrt(np.mean(gw**2)) < max(opts.f_step_tol * s_f, f_floor)
+        log.debug("stopping: force step %.3e (tolerance %.3e)", np.sqrt(np.mean(gw**2)),
+                  max(opts.f_step_tol * s_f, f_floor))
     else:
         f_ok = rf.n_F == 0 or np.linalg.norm(gF) < opts.f_gradient_tol * np.linalg.norm(f)
     if opts.stopping == "scaled" and rf.n_c:  # rigid coefficients: their Gauss–Newton step
@@ -1044,7 +1163,11 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
         return True
     if opts.stopping == "paper":
         return bool(np.linalg.norm(gE) < opts.e_gradient_tol * np.linalg.norm(x[rf.E_slice]))
-    steps, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
+    if held and dtn is not None:
+        _, steps, curv = _held_gradient(rf, dtn.dtn, x, g, steps=True)
+    else:
+        steps, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
+    log.debug("stopping: ln E steps %s (tolerance %.1e)", steps, opts.lnE_step_tol)
     # noise floor: σ̂/√curvature is (a lower bound of) the standard deviation of ln E that the
     # residuals leave; a step far below it changes nothing that the data can tell
     floor = opts.noise_fraction * sigma / np.sqrt(np.maximum(curv, 1e-300))
@@ -1105,17 +1228,25 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     # 1e-3 of the scene's size)
     s_len = rf.rms(x_rest) or 1e-3 * _scene_length(rf)
     f = x[rf.F_slice]
-    dtn = None
+    dtn = dtns = None
     if scaled and rf.n_F and opts.force_variables == "displacement":
         E_x, _ = rf.split(x)
         rf.fp.set_E(E_x)
         dtn = _RememberingDtN(rf.fp.dirichlet_to_neumann())
+        dtns = _DtNAtCurrent(rf, dtn)
         w = dtn.displacement_of(f)
         s_f = float(np.sqrt(np.mean(w**2))) if np.any(w) else s_len
     else:
         # raw forces: their RMS, or the force E_ref s_len h that moves a node by s_len
         s_f = (float(np.sqrt(np.mean(f**2))) if rf.n_F and np.any(f)
                else rf.fp.scene.reference.E * s_len * _mean_edge(rf))
+    # the alternation's E block holds the force-node displacements (its F block then works
+    # with the map at the current E)
+    held_mode = opts.mode == "alternating" and dtns is not None and opts.hold == "displacement"
+
+    def current_dtn() -> _RememberingDtN | None:
+        return dtns.cur if dtns is not None else None
+
     basis = None
     profile = None
     if dtn is not None and opts.force_basis != "nodal":
@@ -1127,7 +1258,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
 
         def profile(xk: np.ndarray) -> ProfiledLnE:
             if not directions:
-                directions.append(np.stack([dtn.apply(b) for b in basis.T], axis=1))
+                directions.append(np.stack([current_dtn().apply(b) for b in basis.T], axis=1))
             return rf.profiled_lnE(xk, directions[0])
     # a translation moves all surface vertices: scale each rigid coefficient so its
     # Gauss–Newton curvature matches that of one force-node displacement component
@@ -1158,7 +1289,10 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     if opts.mode == "joint":
         blocks = ["EF"]
     else:
-        blocks = [b for b in ("F", "E")
+        # holding displacements, E first: the initial forces put the force nodes on their
+        # targets, and E for that boundary motion is the most the data say (an F block first
+        # would slide them to absorb the initial E's misfit); the paper's order otherwise
+        blocks = [b for b in (("E", "F") if held_mode else ("F", "E"))
                   if (b == "F" and rf.n_F) or (b == "E" and (rf.n_E or rf.n_theta))]
 
     comm = rf.fp.comm
@@ -1188,8 +1322,36 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             on_iteration(r)
 
     def run_block(block: str, x_base: np.ndarray, maxiter: int) -> tuple[np.ndarray, int, str]:
-        var = _Variables(rf, block, scaled, s_f, s_c, dtn, basis, s_theta)
+        s_E = None
+        if held_mode and block == "E" and rf.n_E:
+            # ln E in units of √(s_φ / its Gauss–Newton curvature) with the force nodes held:
+            # a curvature of one, so L-BFGS-B's first step of the block (the gradient itself)
+            # is the Gauss–Newton step (measured on Table 1 at 0.6: 94 instead of 121
+            # iterations on four cases; recorded for an exact resume). No step left to take:
+            # the block is done
+            ev = elog.peek("e_scale")
+            if ev is not None:
+                s_E = ev["s"].copy()
+                elog.advance()
+            else:
+                _, st, curv = _held_gradient(rf, dtns.at(x_base).dtn, x_base,
+                                             rf.gradient(x_base), steps=True)
+                s_E = np.where(st < opts.lnE_step_tol, 0.0,
+                               np.sqrt(s_phi / np.maximum(curv, 1e-300)))
+                log.debug("E block: held Gauss-Newton steps %s, scales %s", st, s_E)
+                elog.put("e_scale", {"s": s_E})
+            if not np.any(s_E):
+                return x_base, 0, "block done"
+            s_E = np.where(s_E > 0, s_E, np.max(s_E))
+        var = _Variables(rf, block, scaled, s_f, s_c,
+                         dtns.at(x_base) if held_mode else dtn, basis, s_theta, s_E)
+        held = (_HeldDisplacements(rf, dtns, x_base)
+                if held_mode and block == "E" and rf.n_F else None)
         state = {"x": x_base.copy(), "n": 0}
+
+        def to_x(z: np.ndarray) -> np.ndarray:
+            xz = var.x_of(z, x_base)
+            return held.controls(xz) if held is not None else xz
 
         def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
             z = np.array(z, dtype=float, copy=True)
@@ -1206,9 +1368,11 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                     return ev["phi"], ev["g"].copy()
                 elog.diverge(f"L-BFGS-B asks for another point, |dz| = "
                              f"{np.linalg.norm(z - ev['z']) if z.shape == ev['z'].shape else -1:.3e}")
-            xz = var.x_of(z, x_base)
+            xz = to_x(z)
             try:
                 phi, g = rf.value_and_gradient(xz)
+                if held is not None:
+                    g = _held_gradient(rf, dtns.at(xz).dtn, xz, g)
             except NewtonError as err:  # a step too far for a nonlinear law: back off
                 counter["newton_failures"] = counter.get("newton_failures", 0) + 1
                 if counter["newton_failures"] > 20 or "grad" not in state:
@@ -1224,11 +1388,19 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             return phi, state["grad"].copy()
 
         def callback(zk: np.ndarray, *args: Any) -> None:
-            xk = var.x_of(zk, x_base)
+            xk = to_x(zk)
             state["x"], state["n"] = xk, state["n"] + 1
             record(xk, block)
-            if elog.replay("decide", lambda: _converged(rf, opts, xk, rf.gradient(xk), dtn,
-                                                        s_f, s_len, basis, s_theta, h_c)):
+            if held_mode and block == "E":
+                # the E block ends once E would not move with the force nodes held; whether
+                # the run has converged is decided after the forces have answered
+                if rf.n_E and elog.replay("decide", lambda: bool(np.all(
+                        _held_gradient(rf, dtns.at(xk).dtn, xk, rf.gradient(xk), steps=True)[1]
+                        < opts.lnE_step_tol))):
+                    raise _Stop("block converged")
+            elif elog.replay("decide", lambda: _converged(
+                    rf, opts, xk, rf.gradient(xk), current_dtn(), s_f, s_len, basis, s_theta,
+                    h_c, held=held_mode)):
                 raise _Stop("converged")
             if counter["it"] >= opts.max_iterations:
                 raise _Stop("max_iterations")
@@ -1249,14 +1421,16 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                 msg = "block done"
             return state["x"], state["n"], msg
         except _Stop as stop:
-            return state["x"], state["n"], stop.reason
+            return state["x"], state["n"], ("block done" if stop.reason == "block converged"
+                                            else stop.reason)
 
     def _loop() -> tuple[np.ndarray, str]:
         nonlocal x
         if not (rec.records and rec.records[-1]["trial"] == trial + 1):
             record(x, "initial", advance=False)  # the starting point of a trial
-        if elog.replay("decide", lambda: _converged(rf, opts, x, rf.gradient(x), dtn, s_f,
-                                                    s_len, basis, s_theta, h_c)):
+        if elog.replay("decide", lambda: _converged(rf, opts, x, rf.gradient(x), current_dtn(),
+                                                    s_f, s_len, basis, s_theta, h_c,
+                                                    held=held_mode)):
             return x, "converged"
         stalls = 0
         while True:
@@ -1294,8 +1468,8 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                          "" if prof.converged else " (not converged: lower bounds)")
         return x, reason, prof
     finally:
-        if dtn is not None:
-            dtn.destroy()
+        if dtns is not None:
+            dtns.destroy()
 
 
 # --- discretization error ---------------------------------------------------------------------

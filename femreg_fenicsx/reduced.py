@@ -717,21 +717,32 @@ class ReducedFunctional:
         re-solve each on the kept factorization. Collective."""
         ev = self.evaluate(x)
         fp = self.fp
-        jac, _ = self._linearization(ev, with_residuals=False)
-        curv = np.zeros(len(directions))
         y = fp.K.createVecLeft()
-        for k, (name, j, scale) in enumerate(directions):
+        dus = []
+        for name, j, scale in directions:
             fp.dK_u(j, ev.u, y, name=name)
             y.scale(-scale)
-            du = fp.tangent_solve(y)
+            dus.append(fp.tangent_solve(y))
+        y.destroy()
+        curv = self.curvatures_along(x, dus)
+        for du in dus:
+            du.destroy()
+        return curv
+
+    def curvatures_along(self, x: np.ndarray, dus: list[PETSc.Vec]) -> np.ndarray:
+        """Σ_v |(∂d/∂p) δu_v|² over the moving vertices for each displacement change δu in
+        ``dus``: the Gauss–Newton curvature of Φ at x along it. Collective."""
+        ev = self.evaluate(x)
+        fp = self.fp
+        jac, _ = self._linearization(ev, with_residuals=False)
+        curv = np.zeros(len(dus))
+        for k, du in enumerate(dus):
             darr = fp.vertex_values(du).reshape(-1, 3)
             h_local = 0.0
             for sname, nodes in fp.surfaces.items():
                 r = np.einsum("nij,nj->ni", jac[sname], darr[nodes.blocks])
                 h_local += float(np.sum(r * r))
-            du.destroy()
             curv[k] = fp.comm.allreduce(h_local, op=MPI.SUM)
-        y.destroy()
         return curv
 
     def profiled_lnE(self, x: np.ndarray, force_directions: np.ndarray) -> ProfiledLnE:

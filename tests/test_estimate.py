@@ -154,6 +154,33 @@ def test_table1_as_the_readme_claims(shared_tmp):
         assert png.stat().st_size > 5000
 
 
+#: the alternation's nine cases (mode="alternating" with its defaults) at the README's
+#: settings, per DOLFINx minor version: 147 on 0.5.2 (worst −0.028 %), 0.9 and 0.11 (−0.031 %)
+README_ALTERNATION_TOTALS = {"0.5": 147, "0.9": 147, "0.11": 147}
+README_ALTERNATION_TOTAL = README_ALTERNATION_TOTALS[
+    ".".join(compat.DOLFINX_VERSION.split(".")[:2])]
+
+
+def test_table1_alternating_as_the_readme_claims():
+    """Issue 11's goal for the alternation: Table 1 at the README's settings, every case
+    within 0.1 % and converged, in no more than 1.5× the joint mode's documented
+    iterations, and within 10 % of the count the README documents for the alternation on
+    this DOLFINx. (About 50 s serially.)"""
+    comm = MPI.COMM_WORLD
+    rows = table1(comm, mesh_size=README_TABLE1_H, true_E=list(README_TABLE1),
+                  initial_E=[v[0] for v in README_TABLE1.values()],
+                  options=EstimateOptions(mode="alternating"))
+    summary = [(r["true_E"], round(100 * r["rel_error"], 4), r["iterations"]) for r in rows]
+    for r in rows:
+        assert r["reason"] == "converged", (r, summary)
+        assert abs(r["rel_error"]) < 1e-3, summary
+    total = sum(r["iterations"] for r in rows)
+    assert total <= 1.5 * README_TABLE1_TOTAL, (total, README_TABLE1_TOTAL, summary)
+    assert abs(total - README_ALTERNATION_TOTAL) <= 0.1 * README_ALTERNATION_TOTAL, summary
+    for r in rows:
+        assert comm.allgather(r["recovered_E"]) == [r["recovered_E"]] * comm.size
+
+
 def _serial_on_rank0(fn):
     """fn() on rank 0 only (COMM_SELF work: nothing collective on COMM_WORLD), broadcast."""
     comm = MPI.COMM_WORLD
@@ -372,48 +399,116 @@ def _runs(blocks: list[str]) -> list[tuple[str, int]]:
     return out
 
 
-def test_alternating_mode_records_blocks(md):
-    """The paper's alternation: F and E blocks of at most block_iterations, F first; Φ falls
-    and E moves from 200 towards the true 100 (slowly: the paper's mode is not converged
-    after 12 iterations)."""
-    opts = EstimateOptions(mode="alternating", block_iterations=3, max_iterations=12)
+@pytest.mark.parametrize("hold", ["forces", "displacement"])
+def test_alternating_mode_records_blocks(md, hold):
+    """The alternation: F and E blocks of at most block_iterations, alternating; E is
+    constant during F blocks. Holding forces (the paper's) the F block comes first and the
+    forces are constant during E blocks; holding displacements the E block comes first and
+    the force-node displacements are constant during E blocks (the forces are not). Φ falls
+    and E moves from 200 towards the true 100 (holding displacements: within 1 %)."""
+    opts = EstimateOptions(mode="alternating", block_iterations=3, max_iterations=12, hold=hold)
     rec, res, rf = table1_case(md, true_E=100.0, initial_E=200.0, mesh_size=H, options=opts)
-    rf.fp.destroy()
-    assert res.iterations == 12 and res.reason == "max_iterations"
     assert res.history[0]["block"] == "initial"
     blocks = [r["block"] for r in res.history[1:]]
     assert set(blocks) == {"F", "E"}
     runs = _runs(blocks)
-    assert runs[0][0] == "F"
+    assert runs[0][0] == ("F" if hold == "forces" else "E")
     assert all(n <= 3 for _, n in runs), runs
     assert all(a[0] != b[0] for a, b in zip(runs, runs[1:]))
-    # E is constant during F blocks, forces during E blocks
     for prev, r in zip(res.history, res.history[1:]):
         if r["block"] == "F":
             assert r["E"]["inner"] == prev["E"]["inner"]
-        else:
+        elif hold == "forces":
             assert r["F_norm"] == pytest.approx(prev["F_norm"], rel=1e-12)
+    if hold == "displacement":  # E moved and the forces followed
+        e_runs = [r for r in res.history[1:] if r["block"] == "E"]
+        assert any(r["F_norm"] != pytest.approx(res.history[0]["F_norm"], rel=1e-6)
+                   for r in e_runs)
     phis = [r["phi"] for r in res.history]
     assert all(b <= a * (1 + 1e-12) for a, b in zip(phis, phis[1:]))
     assert phis[-1] < 0.5 * phis[0]
-    assert 100.0 < res.E["inner"] < 200.0
+    if hold == "forces":  # slowly: not converged after 12 iterations
+        assert 100.0 < res.E["inner"] < 200.0
+    else:  # the first E block already takes E from the initial forces' boundary motion
+        assert abs(res.E["inner"] / 100.0 - 1) < 0.01, res.E
+    rf.fp.destroy()
 
 
-@pytest.mark.parametrize("variables, max_error, max_its", [("scaled", 1e-3, 70),
-                                                            ("raw", None, None)])
-def test_alternating_mode_in_scaled_variables(sphere_mesh, variables, max_error, max_its):
-    """The alternation with its default 2-iteration blocks: in scaled variables Table 1's
-    case 100 (from 200, mesh size 0.6) converges within 0.1 % in <= 70 iterations (measured
-    +0.004 % in 47); in the paper's raw variables it is still far off after as many."""
+def test_held_displacement_gradient_and_motion(md):
+    """The E block's variables when holding displacements: along a change of E the
+    force-node displacements stay those of the starting point (to solver precision, up to
+    the rigid motion a floating scene's solution convention adds), and
+    the total gradient in E (∂Φ/∂E + (∂f/∂E)ᵀ ∂Φ/∂f, one Dirichlet-to-Neumann derivative
+    solve) is that of Φ(E) along that path: a Taylor test with second-order remainders."""
+    from femreg_fenicsx.optimizer import (
+        _DtNAtCurrent,
+        _held_gradient,
+        _HeldDisplacements,
+        _RememberingDtN,
+        initial_forces,
+    )
+
+    rf = _make_rf(md, true_E=100.0, initial_E=160.0)
+    fp = rf.fp
+    x0 = rf.initial_controls(initial_forces(rf))
+    dtns = _DtNAtCurrent(rf, _RememberingDtN(fp.dirichlet_to_neumann()))
+    held = _HeldDisplacements(rf, dtns, x0)
+    w0 = fp.restrict_to_forces(rf.evaluate(x0).u)
+    assert np.array_equal(held.controls(x0), x0)  # f(E_base) = f_base exactly
+
+    def at(lnE: float) -> np.ndarray:
+        x = x0.copy()
+        x[rf.E_slice] = np.exp(lnE)
+        return held.controls(x)
+
+    l0 = float(np.log(x0[rf.E_slice][0]))
+    x1 = at(l0 + 0.2)
+    w1 = fp.restrict_to_forces(rf.evaluate(x1).u)
+    # held up to a rigid motion of the body (a floating scene's solution has none): the
+    # change is a + b × X at the force nodes X to solver precision, and small
+    X = fp.forces.coords
+    d = (w1 - w0).reshape(-1, 3)
+    A = np.zeros((X.shape[0], 3, 6))
+    A[:, :, :3] = np.eye(3)
+    A[:, 0, 4], A[:, 0, 5] = X[:, 2], -X[:, 1]  # b × X
+    A[:, 1, 3], A[:, 1, 5] = -X[:, 2], X[:, 0]
+    A[:, 2, 3], A[:, 2, 4] = X[:, 1], -X[:, 0]
+    p, *_ = np.linalg.lstsq(A.reshape(-1, 6), d.ravel(), rcond=None)
+    assert np.max(np.abs(A.reshape(-1, 6) @ p - d.ravel())) <= 1e-8 * np.max(np.abs(w0))
+    assert np.max(np.abs(d)) <= 1e-3 * np.max(np.abs(w0))
+    assert not np.allclose(x1[rf.F_slice], x0[rf.F_slice], rtol=1e-3)
+    xa = at(l0)
+    g = _held_gradient(rf, dtns.at(xa).dtn, xa, rf.gradient(xa))
+    dphi = float(g[rf.E_slice][0] * np.exp(l0))  # dΦ/d ln E
+    phi0 = rf(xa)
+    rem = []
+    for h in (0.04, 0.02, 0.01):
+        rem.append(abs(rf(at(l0 + h)) - phi0 - h * dphi))
+    rates = np.log2(np.array(rem[:-1]) / np.array(rem[1:]))
+    assert np.all(rates > 1.8), (rem, rates)
+    dtns.destroy()
+    fp.destroy()
+
+
+@pytest.mark.parametrize("variables", ["scaled", "raw"])
+def test_alternating_mode_in_scaled_variables(sphere_mesh, variables):
+    """The alternation with its defaults (blocks of 3, holding displacements): in scaled
+    variables Table 1's case 100 (from 200, mesh size 0.6) converges within 0.1 % in no
+    more than 1.5× the joint mode's iterations (measured −0.012 % in 17 against joint's 23);
+    in the paper's raw variables it is still far off after 70."""
     opts = EstimateOptions(mode="alternating", variables=variables, max_iterations=70)
-    assert opts.block_iterations == 2
+    assert opts.block_iterations == 3 and opts.hold == "displacement"
     _, res, rf = table1_case(sphere_mesh(0.6), true_E=100.0, initial_E=200.0, mesh_size=0.6,
                              options=opts)
     rf.fp.destroy()
     err = abs(res.E["inner"] / 100.0 - 1)
     if variables == "scaled":
-        assert res.reason == "converged" and res.iterations <= max_its, res.reason
-        assert err <= max_error, res.E
+        _, joint, rf = table1_case(sphere_mesh(0.6), true_E=100.0, initial_E=200.0,
+                                   mesh_size=0.6)
+        rf.fp.destroy()
+        assert res.reason == "converged", res.reason
+        assert res.iterations <= 1.5 * joint.iterations, (res.iterations, joint.iterations)
+        assert err <= 1e-3, res.E
     else:
         assert err > 10 * 1e-3, res.E  # the paper's raw alternation: not there yet
 

@@ -142,6 +142,14 @@ def part_d(h: float, cases: tuple, prev_a: dict[str, Any] | None) -> dict[str, A
                                    options=EstimateOptions(mode="alternating"))
     out["two_trial"] = run_table(h, cases, label="d/two_trial",
                                  options=EstimateOptions(two_trial=True))
+    # both modes side by side on targets without the inverse crime: from a twice-finer mesh
+    # (part b's) and with part c's noise
+    out["by_targets"] = {}
+    for kind, kw in (("finer mesh", {"target_mesh_size": h / 2}), ("noisy", {"noise": NOISE})):
+        out["by_targets"][kind] = {
+            mode: run_table(h, cases, label=f"d/{kind}/{mode}",
+                            options=EstimateOptions(mode=mode), **kw)
+            for mode in ("joint", "alternating")}
     return out
 
 
@@ -270,6 +278,23 @@ def markdown(res: dict[str, Any]) -> str:
                   f"{'from part (a)' if d['joint_from_part_a'] else 'run here'}); two-trial is "
                   "joint mode with a restart from the recovered E:", "",
                   markdown_table(hdr, body), ""]
+        if d.get("by_targets"):
+            hdr = ["targets", "true E", "joint its", "joint error", "joint factorizations",
+                   "alternating its", "alternating error", "alternating factorizations"]
+            body = []
+            for kind, modes in d["by_targets"].items():
+                for rj, ra in zip(modes["joint"]["rows"], modes["alternating"]["rows"]):
+                    body.append([kind, f"{rj['true_E']:g}", *cell(rj),
+                                 rj.get("factorizations", "-"), *cell(ra),
+                                 ra.get("factorizations", "-")])
+                body.append([kind, "total / seconds",
+                             modes["joint"]["summary"]["total_iterations"],
+                             f"{modes['joint']['summary']['total_seconds']:.0f} s", "",
+                             modes["alternating"]["summary"]["total_iterations"],
+                             f"{modes['alternating']['summary']['total_seconds']:.0f} s", ""])
+            lines += ["Both modes on targets from a twice-finer mesh and on noisy targets "
+                      "(nodal forces, default options otherwise):", "",
+                      markdown_table(hdr, body), ""]
     if "e" in P:
         e = P["e"]
         hdr = ["reuse", "recovered E", "error", "iterations", "forward / adjoint solves",

@@ -769,10 +769,11 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--block-iterations", type=int, default=3,
                    help="L-BFGS-B iterations per F or E block of --mode alternating "
                         "(default 3, measured; the paper: 5)")
-    p.add_argument("--hold", default="displacement", choices=["displacement", "forces"],
+    p.add_argument("--hold", default=None, choices=["displacement", "forces"],
                    help="what the E block of --mode alternating holds: the force-node "
-                        "displacements (default; the forces follow E through the "
-                        "Dirichlet-to-Neumann map) or the nodal forces (the paper's)")
+                        "displacements (default with nodal forces; the forces follow E "
+                        "through the Dirichlet-to-Neumann map) or the forces (the paper's; "
+                        "default with a --force-basis)")
     p.add_argument("--two-trial", action="store_true", help="the paper's two-trial scheme")
     p.add_argument("--reuse", default=None, choices=["refactor", "krylov"],
                    help="after an E change: CG preconditioned by the kept factorization of the "

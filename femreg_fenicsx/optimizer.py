@@ -98,10 +98,16 @@ class EstimateOptions:
     #: what the E block of the alternation holds fixed (scaled variables with displacement
     #: force variables): ``"displacement"`` — the force-node displacements, the forces
     #: following E through the Dirichlet-to-Neumann map at each E (one more factorization
-    #: per E), so an E step moves only what the held boundary does not fix — or
-    #: ``"forces"`` (the paper's: the nodal forces held, so an E step also moves the force
-    #: nodes off the targets the F block put them on)
-    hold: str = "displacement"
+    #: per E), so an E step moves only what the held boundary does not fix; with a force
+    #: basis the forces follow E along the joint Gauss–Newton response instead and the F
+    #: block is whitened by its Gauss–Newton Hessian — or ``"forces"`` (the paper's: the
+    #: forces held, so an E step also moves the force nodes off the targets the F block put
+    #: them on). None (default): "displacement" for nodal forces, "forces" with a force
+    #: basis (measured with the polynomial basis: Table 1's case 100 +0.09 % in 71
+    #: iterations holding forces, −4.4 % and no descent direction after 175 holding
+    #: displacements; the layered box from E 10 −18.6 % and −0.63 %, from 60 −0.02 % and
+    #: −0.63 %)
+    hold: str | None = None
     max_iterations: int = 300
     two_trial: bool = False
     stopping: str = "scaled"
@@ -137,8 +143,10 @@ class EstimateOptions:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise SceneError(f"mode = {self.mode!r}, expected one of {MODES}")
+        if self.hold is None:
+            self.hold = "displacement" if self.force_basis == "nodal" else "forces"
         if self.hold not in ("displacement", "forces"):
-            raise SceneError(f"hold = {self.hold!r}, expected 'displacement' or 'forces'")
+            raise SceneError(f"hold = {self.hold!r}, expected 'displacement', 'forces' or None")
         if self.stopping not in STOPPING:
             raise SceneError(f"stopping = {self.stopping!r}, expected one of {STOPPING}")
         if self.force_variables not in ("displacement", "force"):
@@ -660,8 +668,12 @@ class _Variables:
     def __init__(self, rf: ReducedFunctional, block: str, scaled: bool, s_f: float,
                  s_c: float, dtn: DirichletToNeumann | None = None,
                  basis: np.ndarray | None = None, s_theta: np.ndarray | None = None,
-                 s_E: np.ndarray | None = None) -> None:
+                 s_E: np.ndarray | None = None, T_F: np.ndarray | None = None) -> None:
         self.rf, self.block, self.scaled, self.dtn = rf, block, scaled, dtn
+        # force coefficients θ / s_w = T_F z (a force basis, scaled only; identity unless
+        # given: the alternation's F block whitens them by their Gauss–Newton Hessian)
+        self.T_F = T_F if scaled and basis is not None and dtn is not None else None
+        self._T_F_inv = None if self.T_F is None else np.linalg.inv(self.T_F)
         # ln E in units of s_E (scaled only; 1 unless given: the alternation's E block puts
         # its Gauss–Newton step at one unit, where L-BFGS-B's first step goes)
         self.s_E = np.ones(rf.n_E) if s_E is None or not scaled else np.asarray(s_E, float)
@@ -691,6 +703,8 @@ class _Variables:
             if self.basis is not None:
                 w = self.basis.T @ w
             z[self.zF] = w / self.s_f if self.scaled else w
+            if self._T_F_inv is not None:
+                z[self.zF] = self._T_F_inv @ z[self.zF]
         if self.has_c:
             c = x[rf.c_slice]
             z[self.zc] = c / self.s_c if self.scaled else c
@@ -707,6 +721,8 @@ class _Variables:
             x[rf.E_slice] = np.exp(z[self.zE] * self.s_E) if self.scaled else z[self.zE]
         if self.has_F:
             w = z[self.zF] * self.s_f if self.scaled else z[self.zF].copy()
+            if self.T_F is not None:
+                w = self.T_F @ w
             if self.basis is not None:
                 w = self.basis @ w
             x[rf.F_slice] = self.dtn.apply(w) if self.dtn is not None else w
@@ -730,6 +746,8 @@ class _Variables:
             if self.basis is not None:
                 gF = self.basis.T @ gF
             g[self.zF] = gF * self.s_f if self.scaled else gF
+            if self.T_F is not None:
+                g[self.zF] = self.T_F.T @ g[self.zF]
         if self.has_c:
             gc = gx[rf.c_slice]
             g[self.zc] = gc * self.s_c if self.scaled else gc
@@ -803,6 +821,9 @@ class _DtNAtCurrent:
             rf.fp.set_E(E)
         key = self._now()
         if not (np.array_equal(key[0], self._key[0]) and np.array_equal(key[1], self._key[1])):
+            # a new factorization: moving the map by CG on the kept one (as K's
+            # reuse="krylov" route) was measured slower, 146 s against 55 s on Table 1 at
+            # 3939 dofs and 176 s against 142 s on one case at 55k dofs
             self.cur.destroy()
             self.cur = _RememberingDtN(rf.fp.dirichlet_to_neumann())
             self._key = key
@@ -841,6 +862,64 @@ class _HeldDisplacements:
         return x
 
 
+class _ProfiledResponse:
+    """The E block of the alternation with a force basis: the basis coefficients and the
+    rigid coefficients c follow ln E along the Gauss–Newton response of the joint model at
+    the block's start, [a; c](E) = [a; c]_base + R (ln E − ln E_base) with
+    R = −H_rr⁻¹ H_rE (forces f = f_base + S B s_w a, S the map at the block's E): where E and
+    the forces trade off along a valley (a box's flat loaded face), the block moves along
+    it instead of across. The gradient in ln E is the total one, ∂Φ/∂ln E + Rᵀ ∂Φ/∂[a; c];
+    ``curvature`` is the profiled Gauss–Newton curvature (the Schur complement), used to
+    scale ln E. Costs m + n_E + n_c re-solves at the block's start. Collective."""
+
+    def __init__(self, rf: ReducedFunctional, x_base: np.ndarray, dtn: _RememberingDtN,
+                 basis: np.ndarray, s_f: float) -> None:
+        self.rf = rf
+        m = basis.shape[1]
+        self.dirs = np.stack([dtn.apply(s_f * b) for b in basis.T], axis=1)
+        H = rf.profiled_lnE(x_base, self.dirs).hessian
+        n_e, n_r = rf.n_E, m + rf.n_c
+        iE, iR = np.arange(n_e), np.arange(n_e, n_e + n_r)
+        H_rr_inv = np.linalg.pinv(H[np.ix_(iR, iR)], rcond=1e-12, hermitian=True)
+        H_rE = H[np.ix_(iR, iE)]
+        self.R = -H_rr_inv @ H_rE
+        self.curvature = np.diag(H[np.ix_(iE, iE)] + H_rE.T @ self.R).copy()
+        self.m = m
+        self.x_base = x_base.copy()
+        self.lnE0 = np.log(x_base[rf.E_slice])
+
+    def controls(self, x: np.ndarray) -> np.ndarray:
+        rf, x = self.rf, x.copy()
+        d = np.log(x[rf.E_slice]) - self.lnE0
+        if not np.any(d):
+            x[rf.F_slice] = self.x_base[rf.F_slice]
+            x[rf.c_slice] = self.x_base[rf.c_slice]
+            return x
+        resp = self.R @ d
+        x[rf.F_slice] = self.x_base[rf.F_slice] + self.dirs @ resp[:self.m]
+        x[rf.c_slice] = self.x_base[rf.c_slice] + resp[self.m:]
+        return x
+
+    def gradient(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        rf, g = self.rf, g.copy()
+        g_resp = np.concatenate([self.dirs.T @ g[rf.F_slice], g[rf.c_slice]])
+        g[rf.E_slice] += (self.R.T @ g_resp) / x[rf.E_slice]
+        return g
+
+
+def _following_steps(rf: ReducedFunctional, held: Any, dtns: _DtNAtCurrent, x: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Newton steps of ln E (and curvatures) at x with the forces following as the E
+    block ``held`` makes them: along a :class:`_ProfiledResponse` (its block-start profiled
+    curvature), else with the force nodes held (:func:`_held_gradient`). Collective."""
+    if isinstance(held, _ProfiledResponse):
+        gE = held.gradient(x, rf.gradient(x))[rf.E_slice]
+        curv = held.curvature
+        return np.abs(gE * x[rf.E_slice]) / np.maximum(curv, 1e-300), curv
+    _, st, curv = _held_gradient(rf, dtns.at(x).dtn, x, rf.gradient(x), steps=True)
+    return st, curv
+
+
 def _held_gradient(rf: ReducedFunctional, dtn: DirichletToNeumann, x: np.ndarray,
                    g: np.ndarray, *, steps: bool = False
                    ) -> np.ndarray | tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -875,6 +954,22 @@ def _held_gradient(rf: ReducedFunctional, dtn: DirichletToNeumann, x: np.ndarray
     gE = E[rf._free] * g[rf.E_slice]
     st = np.where(curv > 0, np.abs(gE) / np.where(curv > 0, curv, 1.0), np.inf)
     return g, st, curv
+
+
+def _whitening(rf: ReducedFunctional, x: np.ndarray, dtn: _RememberingDtN, basis: np.ndarray,
+               s_f: float, s_phi: float) -> np.ndarray:
+    """T with Tᵀ H T = I on the span H sees (H: the Gauss–Newton Hessian of Φ / s_φ in the
+    scaled force coefficients θ / s_w of w = B θ at x, from the joint Gauss–Newton model;
+    eigenvalues below 1e-4 of the largest held at that floor: measured on the layered box
+    from E 10, 1e-10 let L-BFGS-B's first steps run along directions the targets barely see
+    and ended at −35 %, 1e-2 whitened too little). Collective."""
+    m = basis.shape[1]
+    directions = np.stack([dtn.apply(s_f * b) for b in basis.T], axis=1)
+    prof = rf.profiled_lnE(x, directions)
+    H = prof.hessian[rf.n_E:rf.n_E + m, rf.n_E:rf.n_E + m] / s_phi
+    lam, V = np.linalg.eigh(0.5 * (H + H.T))
+    lam = np.maximum(lam, 1e-4 * max(float(lam.max()), 1e-300))
+    return V / np.sqrt(lam)
 
 
 # --- the driver -------------------------------------------------------------------------------
@@ -1117,11 +1212,15 @@ def _E_dict(rf: ReducedFunctional, x: np.ndarray) -> dict[str, float]:
 def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: np.ndarray,
                dtn: DirichletToNeumann | None, s_f: float, s_len: float,
                basis: np.ndarray | None = None, s_theta: np.ndarray | None = None,
-               h_c: np.ndarray | None = None, held: bool = False) -> bool:
+               h_c: np.ndarray | None = None, held: bool = False,
+               profile: Callable[[np.ndarray], ProfiledLnE] | None = None) -> bool:
     """The stopping rule (see the module docstring). ``h_c``: Gauss–Newton curvatures of the
     rigid coefficients c (:func:`_rigid_curvatures`). ``held``: judge ln E by its step with
     the force-node displacements held (:func:`_held_gradient`; ``dtn`` at x's E) instead of
-    the forces (the alternation that holds displacements)."""
+    the forces (the alternation that holds displacements); ``profile``: by its step with the
+    forces in their basis profiled out (the joint Gauss–Newton step, m + n_E + n_c
+    re-solves: with a basis the force nodes cannot be held, and the held step stays
+    nonzero at the optimum)."""
     gE, gF = g[rf.E_slice], g[rf.F_slice]
     f = x[rf.F_slice]
     sigma = rf.rms(x)  # σ̂ of the noise floors below
@@ -1163,7 +1262,11 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
         return True
     if opts.stopping == "paper":
         return bool(np.linalg.norm(gE) < opts.e_gradient_tol * np.linalg.norm(x[rf.E_slice]))
-    if held and dtn is not None:
+    if profile is not None:
+        prof = profile(x)
+        steps = np.abs(prof.step)
+        curv = 1.0 / np.maximum(prof.inverse_curvature, 1e-300)
+    elif held and dtn is not None:
         _, steps, curv = _held_gradient(rf, dtn.dtn, x, g, steps=True)
     else:
         steps, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
@@ -1257,6 +1360,10 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         directions: list[np.ndarray] = []  # the basis as nodal forces S B, made when needed
 
         def profile(xk: np.ndarray) -> ProfiledLnE:
+            # holding displacements the F block's span is S(E) B at the current E
+            if held_mode:
+                return rf.profiled_lnE(xk, np.stack([dtns.at(xk).apply(b) for b in basis.T],
+                                                    axis=1))
             if not directions:
                 directions.append(np.stack([current_dtn().apply(b) for b in basis.T], axis=1))
             return rf.profiled_lnE(xk, directions[0])
@@ -1292,7 +1399,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         # holding displacements, E first: the initial forces put the force nodes on their
         # targets, and E for that boundary motion is the most the data say (an F block first
         # would slide them to absorb the initial E's misfit); the paper's order otherwise
-        blocks = [b for b in (("E", "F") if held_mode else ("F", "E"))
+        blocks = [b for b in (("E", "F") if held_mode and basis is None else ("F", "E"))
                   if (b == "F" and rf.n_F) or (b == "E" and (rf.n_E or rf.n_theta))]
 
     comm = rf.fp.comm
@@ -1323,8 +1430,14 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
 
     def run_block(block: str, x_base: np.ndarray, maxiter: int) -> tuple[np.ndarray, int, str]:
         s_E = None
+        held: _HeldDisplacements | _ProfiledResponse | None = None
+        if held_mode and block == "E" and rf.n_F:
+            # the forces follow E: with nodal forces the force nodes stay put, with a basis
+            # the forces move along the joint Gauss–Newton model's response
+            held = (_ProfiledResponse(rf, x_base, dtns.at(x_base), basis, s_f)
+                    if basis is not None else _HeldDisplacements(rf, dtns, x_base))
         if held_mode and block == "E" and rf.n_E:
-            # ln E in units of √(s_φ / its Gauss–Newton curvature) with the force nodes held:
+            # ln E in units of √(s_φ / its Gauss–Newton curvature) with the forces following:
             # a curvature of one, so L-BFGS-B's first step of the block (the gradient itself)
             # is the Gauss–Newton step (measured on Table 1 at 0.6: 94 instead of 121
             # iterations on four cases; recorded for an exact resume). No step left to take:
@@ -1334,19 +1447,29 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                 s_E = ev["s"].copy()
                 elog.advance()
             else:
-                _, st, curv = _held_gradient(rf, dtns.at(x_base).dtn, x_base,
-                                             rf.gradient(x_base), steps=True)
+                st, curv = _following_steps(rf, held, dtns, x_base)
                 s_E = np.where(st < opts.lnE_step_tol, 0.0,
                                np.sqrt(s_phi / np.maximum(curv, 1e-300)))
-                log.debug("E block: held Gauss-Newton steps %s, scales %s", st, s_E)
+                log.debug("E block: Gauss-Newton steps %s, scales %s", st, s_E)
                 elog.put("e_scale", {"s": s_E})
             if not np.any(s_E):
                 return x_base, 0, "block done"
             s_E = np.where(s_E > 0, s_E, np.max(s_E))
+        T_F = None
+        if held_mode and block == "F" and basis is not None:
+            # the basis coefficients whitened by their Gauss–Newton Hessian at the block's
+            # start (m re-solves): L-BFGS-B's first step is then the Gauss–Newton step of the
+            # block, where restarted memory otherwise crawls along the directions the
+            # targets barely see (sideways on a flat face)
+            ev = elog.peek("f_scale")
+            if ev is not None:
+                T_F = ev["T"].reshape(basis.shape[1], basis.shape[1]).copy()
+                elog.advance()
+            else:
+                T_F = _whitening(rf, x_base, dtns.at(x_base), basis, s_f, s_phi)
+                elog.put("f_scale", {"T": T_F})
         var = _Variables(rf, block, scaled, s_f, s_c,
-                         dtns.at(x_base) if held_mode else dtn, basis, s_theta, s_E)
-        held = (_HeldDisplacements(rf, dtns, x_base)
-                if held_mode and block == "E" and rf.n_F else None)
+                         dtns.at(x_base) if held_mode else dtn, basis, s_theta, s_E, T_F)
         state = {"x": x_base.copy(), "n": 0}
 
         def to_x(z: np.ndarray) -> np.ndarray:
@@ -1371,7 +1494,9 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             xz = to_x(z)
             try:
                 phi, g = rf.value_and_gradient(xz)
-                if held is not None:
+                if isinstance(held, _ProfiledResponse):
+                    g = held.gradient(xz, g)
+                elif held is not None:
                     g = _held_gradient(rf, dtns.at(xz).dtn, xz, g)
             except NewtonError as err:  # a step too far for a nonlinear law: back off
                 counter["newton_failures"] = counter.get("newton_failures", 0) + 1
@@ -1395,12 +1520,12 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                 # the E block ends once E would not move with the force nodes held; whether
                 # the run has converged is decided after the forces have answered
                 if rf.n_E and elog.replay("decide", lambda: bool(np.all(
-                        _held_gradient(rf, dtns.at(xk).dtn, xk, rf.gradient(xk), steps=True)[1]
-                        < opts.lnE_step_tol))):
+                        _following_steps(rf, held, dtns, xk)[0] < opts.lnE_step_tol))):
                     raise _Stop("block converged")
             elif elog.replay("decide", lambda: _converged(
                     rf, opts, xk, rf.gradient(xk), current_dtn(), s_f, s_len, basis, s_theta,
-                    h_c, held=held_mode)):
+                    h_c, held=held_mode,
+                    profile=profile if held_mode and basis is not None else None)):
                 raise _Stop("converged")
             if counter["it"] >= opts.max_iterations:
                 raise _Stop("max_iterations")

@@ -1348,30 +1348,34 @@ class DirichletToNeumann:
         self.K0.mult(self._u, self._r)
         return fp.reaction_forces(self._r)
 
-    def derivative(self, j: int, name: str = "E", *, du: PETSc.Vec | None = None
-                   ) -> np.ndarray:
-        """∂(D w)/∂θ_j for the w of the last :meth:`apply` (θ = E by default, or another
-        parameter of the law), the forward problem at E₀: with u the held-force-dof solution
-        of that apply, y = (∂K/∂θ_j) u and δu = KD⁻¹(−y, zero on the force dofs), the change
-        of the reaction y + K₀ δu. ``du``: also receives δu, the displacement change at the
-        held force nodes (∂u/∂θ_j with w held). One triangular solve. Collective."""
+    def derivative(self, j: int, name: str = "E", *, w: np.ndarray | None = None,
+                   du: PETSc.Vec | None = None) -> np.ndarray:
+        """∂(D w)/∂θ_j (θ = E by default, or another parameter of the law), the forward
+        problem at E₀, for ``w`` (default: the w of the last :meth:`apply`; a different one
+        is applied first): with u the held-force-dof solution of w, y = (∂K/∂θ_j) u and
+        δu = KD⁻¹(−y, zero on the force dofs), the change of the reaction y + K₀ δu.
+        ``du``: also receives δu, the displacement change at the held force nodes
+        (∂u/∂θ_j with w held). One triangular solve. Collective."""
         fp = self.fp
         if not np.array_equal(fp.E, self.E0):
             raise SolverError("DirichletToNeumann.derivative needs the forward problem at "
                               f"E0 = {self.E0}, it is at {fp.E}")
+        if w is not None and not np.array_equal(w, self._last_w):
+            self.apply(w)
         y = fp.dK_u(j, self._u, name=name)
         b = y.copy()
         b.scale(-1.0)
         arr_b = b.getArray()
         arr_b[self._rows] = 0.0
         b.stateIncrease()
-        out = du
-        du = self.K0.createVecLeft() if out is None else out
-        self.solve(b, du)
-        fp.check_residual(self.KD, du, b, "Dirichlet-to-Neumann derivative solve")
-        self.K0.multAdd(du, y, self._r)  # r = K0 du + y
-        for v in (y, b) if out is not None else (y, b, du):
-            v.destroy()
+        dx = self.K0.createVecLeft() if du is None else du
+        self.solve(b, dx)
+        fp.check_residual(self.KD, dx, b, "Dirichlet-to-Neumann derivative solve")
+        self.K0.multAdd(dx, y, self._r)  # r = K0 dx + y
+        y.destroy()
+        b.destroy()
+        if du is None:
+            dx.destroy()
         return fp.reaction_forces(self._r)
 
     def solve(self, b: PETSc.Vec, x: PETSc.Vec) -> PETSc.Vec:

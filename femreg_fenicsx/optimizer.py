@@ -872,11 +872,11 @@ class _ProfiledResponse:
     ``curvature`` is the profiled Gauss–Newton curvature (the Schur complement), used to
     scale ln E. Costs m + n_E + n_c re-solves at the block's start. Collective."""
 
-    def __init__(self, rf: ReducedFunctional, x_base: np.ndarray, dtn: _RememberingDtN,
-                 basis: np.ndarray, s_f: float) -> None:
+    def __init__(self, rf: ReducedFunctional, x_base: np.ndarray, directions: np.ndarray
+                 ) -> None:
         self.rf = rf
-        m = basis.shape[1]
-        self.dirs = np.stack([dtn.apply(s_f * b) for b in basis.T], axis=1)
+        self.dirs = np.asarray(directions, dtype=float)  # S B s_w: nodal forces per coefficient
+        m = self.dirs.shape[1]
         H = rf.profiled_lnE(x_base, self.dirs).hessian
         n_e, n_r = rf.n_E, m + rf.n_c
         iE, iR = np.arange(n_e), np.arange(n_e, n_e + n_r)
@@ -932,20 +932,18 @@ def _held_gradient(rf: ReducedFunctional, dtn: DirichletToNeumann, x: np.ndarray
     forces put them (the F-held step of :meth:`ReducedFunctional.lnE_gauss_newton_steps`
     calls a valley where E and the forces trade off converged). Collective."""
     w = rf.fp.restrict_to_forces(rf.evaluate(x).u)
-    if not np.array_equal(dtn._last_w, w):
-        dtn.apply(w)
     g = g.copy()
     gF = g[rf.F_slice]
     E, _ = rf.split(x)
     dus = []
     for k, j in enumerate(rf._free):
         du = dtn.K0.createVecLeft() if steps else None
-        g[rf.E_slice.start + k] += float(gF @ dtn.derivative(int(j), du=du))
+        g[rf.E_slice.start + k] += float(gF @ dtn.derivative(int(j), w=w, du=du))
         if du is not None:
             du.scale(float(E[j]))
             dus.append(du)
     for k, (name, j) in enumerate(rf.theta):
-        g[rf.theta_slice.start + k] += float(gF @ dtn.derivative(int(j), name))
+        g[rf.theta_slice.start + k] += float(gF @ dtn.derivative(int(j), name, w=w))
     if not steps:
         return g
     curv = rf.curvatures_along(x, dus)
@@ -956,15 +954,15 @@ def _held_gradient(rf: ReducedFunctional, dtn: DirichletToNeumann, x: np.ndarray
     return g, st, curv
 
 
-def _whitening(rf: ReducedFunctional, x: np.ndarray, dtn: _RememberingDtN, basis: np.ndarray,
-               s_f: float, s_phi: float) -> np.ndarray:
+def _whitening(rf: ReducedFunctional, x: np.ndarray, directions: np.ndarray, s_phi: float
+               ) -> np.ndarray:
     """T with Tᵀ H T = I on the span H sees (H: the Gauss–Newton Hessian of Φ / s_φ in the
-    scaled force coefficients θ / s_w of w = B θ at x, from the joint Gauss–Newton model;
+    scaled force coefficients θ / s_w of w = B θ at x, ``directions`` = S B s_w their nodal
+    forces, from the joint Gauss–Newton model;
     eigenvalues below 1e-4 of the largest held at that floor: measured on the layered box
     from E 10, 1e-10 let L-BFGS-B's first steps run along directions the targets barely see
     and ended at −35 %, 1e-2 whitened too little). Collective."""
-    m = basis.shape[1]
-    directions = np.stack([dtn.apply(s_f * b) for b in basis.T], axis=1)
+    m = directions.shape[1]
     prof = rf.profiled_lnE(x, directions)
     H = prof.hessian[rf.n_E:rf.n_E + m, rf.n_E:rf.n_E + m] / s_phi
     lam, V = np.linalg.eigh(0.5 * (H + H.T))
@@ -1234,9 +1232,9 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
         # displacement is determined (σ̂ per free component, spread over the nodes by a basis)
         n_free = basis.shape[1] if basis is not None else rf.n_F
         f_floor = opts.noise_fraction * sigma * math.sqrt(n_free / max(rf.n_F, 1))
-        f_ok = rf.n_F == 0 or np.sqrt(np.mean(gw**2)) < max(opts.f_step_tol * s_f, f_floor)
-        log.debug("stopping: force step %.3e (tolerance %.3e)", np.sqrt(np.mean(gw**2)),
-                  max(opts.f_step_tol * s_f, f_floor))
+        f_step, f_tol = float(np.sqrt(np.mean(gw**2))), max(opts.f_step_tol * s_f, f_floor)
+        f_ok = rf.n_F == 0 or f_step < f_tol
+        log.debug("stopping: force step %.3e (tolerance %.3e)", f_step, f_tol)
     else:
         f_ok = rf.n_F == 0 or np.linalg.norm(gF) < opts.f_gradient_tol * np.linalg.norm(f)
     if opts.stopping == "scaled" and rf.n_c:  # rigid coefficients: their Gauss–Newton step
@@ -1357,16 +1355,20 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                  else rf.laplace_beltrami_force_basis(opts.force_modes))
         x = x.copy()  # start from the initial forces' part in the basis
         x[rf.F_slice] = dtn.apply(basis @ (basis.T @ w))
-        directions: list[np.ndarray] = []  # the basis as nodal forces S B, made when needed
+        directions: dict[str, Any] = {}  # the basis as nodal forces S B, and the map S
+
+        def basis_forces(dmap: _RememberingDtN) -> np.ndarray:
+            """S B for the map S (kept while S is the same map: m solves each)."""
+            if directions.get("map") is not dmap:
+                directions.update(map=dmap, SB=np.stack([dmap.apply(b) for b in basis.T],
+                                                        axis=1))
+            return directions["SB"]
 
         def profile(xk: np.ndarray) -> ProfiledLnE:
-            # holding displacements the F block's span is S(E) B at the current E
-            if held_mode:
-                return rf.profiled_lnE(xk, np.stack([dtns.at(xk).apply(b) for b in basis.T],
-                                                    axis=1))
-            if not directions:
-                directions.append(np.stack([current_dtn().apply(b) for b in basis.T], axis=1))
-            return rf.profiled_lnE(xk, directions[0])
+            # holding displacements the F block's span is S(E) B at the current E; else the
+            # span of the first map asked
+            return rf.profiled_lnE(xk, basis_forces(dtns.at(xk) if held_mode else
+                                                    directions.get("map", current_dtn())))
     # a translation moves all surface vertices: scale each rigid coefficient so its
     # Gauss–Newton curvature matches that of one force-node displacement component
     h_c = _rigid_curvatures(rf, x) if rf.n_c else np.ones(0)
@@ -1434,7 +1436,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
         if held_mode and block == "E" and rf.n_F:
             # the forces follow E: with nodal forces the force nodes stay put, with a basis
             # the forces move along the joint Gauss–Newton model's response
-            held = (_ProfiledResponse(rf, x_base, dtns.at(x_base), basis, s_f)
+            held = (_ProfiledResponse(rf, x_base, s_f * basis_forces(dtns.at(x_base)))
                     if basis is not None else _HeldDisplacements(rf, dtns, x_base))
         if held_mode and block == "E" and rf.n_E:
             # ln E in units of √(s_φ / its Gauss–Newton curvature) with the forces following:
@@ -1466,7 +1468,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                 T_F = ev["T"].reshape(basis.shape[1], basis.shape[1]).copy()
                 elog.advance()
             else:
-                T_F = _whitening(rf, x_base, dtns.at(x_base), basis, s_f, s_phi)
+                T_F = _whitening(rf, x_base, s_f * basis_forces(dtns.at(x_base)), s_phi)
                 elog.put("f_scale", {"T": T_F})
         var = _Variables(rf, block, scaled, s_f, s_c,
                          dtns.at(x_base) if held_mode else dtn, basis, s_theta, s_E, T_F)

@@ -513,7 +513,8 @@ def test_profiled_response_gradient_and_whitening(box_mesh):
     w = dtn.displacement_of(x0[rf.F_slice])
     s_f = float(np.sqrt(np.mean(w**2)))
     x0[rf.F_slice] = dtn.apply(basis @ (basis.T @ w))
-    resp = _ProfiledResponse(rf, x0, dtn, basis, s_f)
+    dirs = np.stack([dtn.apply(s_f * b) for b in basis.T], axis=1)
+    resp = _ProfiledResponse(rf, x0, dirs)
     assert np.array_equal(resp.controls(x0), x0)
 
     def at(lnE: float) -> np.ndarray:
@@ -531,8 +532,7 @@ def test_profiled_response_gradient_and_whitening(box_mesh):
     assert resp.curvature[0] > 0
 
     s_phi = 1.0
-    T = _whitening(rf, x0, dtn, basis, s_f, s_phi)
-    dirs = np.stack([dtn.apply(s_f * b) for b in basis.T], axis=1)
+    T = _whitening(rf, x0, dirs, s_phi)
     m = basis.shape[1]
     H = rf.profiled_lnE(x0, dirs).hessian[rf.n_E:rf.n_E + m, rf.n_E:rf.n_E + m] / s_phi
     lam = np.linalg.eigvalsh(0.5 * (H + H.T))

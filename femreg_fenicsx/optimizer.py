@@ -429,7 +429,8 @@ class _EvalLog:
     ``evaluations.log`` as it goes, so that a resumed run replays its trial exactly.
 
     Events, in the order the optimizer made them: ``trial`` (a trial's start: its x and
-    iteration count), ``scales`` (s_len, s_f, s_phi, s_c, s_theta, h_c), ``eval`` (the z
+    iteration count), ``scales`` (s_len, s_f, s_phi, s_c, s_theta, h_c), ``start`` (a
+    block's starting z), ``eval`` (the z
     L-BFGS-B asked for, the scaled Φ and ∇Φ it got), ``decide`` (a stopping-rule answer)
     and ``value`` (a Φ the alternation compared). Each is a frame (magic, length, CRC-32,
     JSON header + float64 arrays) appended, flushed and fsync'ed by rank 0, so a run
@@ -559,6 +560,22 @@ class _EvalLog:
         self.put(tag, v=v if isinstance(v, bool | float) else
                  (bool(v) if isinstance(v, np.bool_) else float(v)))
         return v
+
+    def start(self, compute: Callable[[], np.ndarray]) -> np.ndarray:
+        """A block's starting z: recorded in replay, else ``compute()`` recorded. z0 maps
+        the forces through a Dirichlet-to-Neumann solve, which on several ranks differs from
+        run to run in its last bits; L-BFGS-B's iterates (E among them) are bitwise the
+        recorded ones only from the recorded z0. A log without ``start`` events (an older
+        femreg) replays from the recomputed one, as it did."""
+        if self.replaying and self.events[self.pos]["tag"] != "start":
+            return compute()
+        ev = self.peek("start")
+        if ev is not None:
+            self.advance()
+            return ev["z"].copy()
+        z0 = compute()
+        self.put("start", {"z": z0})
+        return z0
 
 
 def _same_point(a: np.ndarray, b: np.ndarray) -> bool:
@@ -1534,7 +1551,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
 
         try:
             res = scipy.optimize.minimize(
-                fun, var.z_of(x_base), jac=True, method="L-BFGS-B",
+                fun, elog.start(lambda: var.z_of(x_base)), jac=True, method="L-BFGS-B",
                 bounds=var.bounds(E_min, opts.parameter_bounds),
                 callback=callback,
                 options={"maxiter": maxiter, "maxcor": opts.maxcor, "ftol": 0.0, "gtol": 0.0,

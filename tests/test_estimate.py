@@ -932,10 +932,15 @@ def test_noisy_targets_recovered_with_polynomial_forces(md):
     # < 150, E 0.8 % further from the truth): in this flat noisy valley the count moves with
     # any constant factor on Φ, so only convergence before the cap is asserted
     assert res.iterations < 300
-    # the noise floor of the stopping rule stops sooner, at an E the data cannot tell apart
+    # the noise floor of the stopping rule stops sooner, at an E the data cannot tell apart:
+    # within half the standard deviation of ln E the residuals leave (1.8 % here). Measured
+    # |ln(floored / converged)| ≤ 0.45 % = 0.25 std over five runs on 2 ranks, where the
+    # converged E itself spreads by 0.24 % from run to run (the valley is that flat; the
+    # earlier fixed bound of 0.5 % failed once there at 0.52 %)
     floored = estimate(rf, EstimateOptions(force_basis="polynomial", force_degree=4,
                                            noise_fraction=0.1))
     assert floored.reason == "converged"
     assert floored.iterations < res.iterations
-    assert abs(floored.E["inner"] / res.E["inner"] - 1) < 0.005, (floored.E, res.E)
+    assert abs(np.log(floored.E["inner"] / res.E["inner"])) < 0.5 * res.lnE_std["inner"], (
+        floored.E, res.E, res.lnE_std)
     rf.fp.destroy()

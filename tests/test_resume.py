@@ -19,7 +19,7 @@ import pytest
 from femreg_fenicsx import compat
 from femreg_fenicsx import mesh as meshmod
 from femreg_fenicsx.experiments import synthetic_targets
-from femreg_fenicsx.forward import ForwardProblem
+from femreg_fenicsx.forward import DirichletToNeumann, ForwardProblem
 from femreg_fenicsx.optimizer import EstimateOptions, estimate
 from femreg_fenicsx.reduced import ReducedFunctional
 
@@ -165,6 +165,26 @@ def test_exact_resume_alternating(md, shared_tmp):
     """The alternation (blocks of 2) killed inside and at the end of a block."""
     opts = EstimateOptions(mode="alternating", max_iterations=80)
     _check_kills(md, shared_tmp, opts, (3, 8))
+
+
+@pytest.mark.serial
+def test_pure_replay_exact_when_solves_differ_in_last_bits(md, shared_tmp, monkeypatch):
+    """On several ranks the Dirichlet-to-Neumann solves differ from run to run in the last
+    bits, so a resumed run's map does not reproduce the recorded starting forces and maps
+    them to its variables by a fresh solve (CI, 2 ranks: the replayed E then differed from
+    the checkpoint's at 1e-16). Simulated serially: the resumed run's map perturbed by
+    2e-14 relative; its replay must still land on the checkpoint's E
+    bitwise (a block's starting z is recorded) and never diverge."""
+    d = shared_tmp / "killed"
+    with pytest.raises(_Killed):
+        _run(md, EstimateOptions(), outdir=d, on_iteration=_kill_after(4))
+    before = _history(d / "history.jsonl")
+    x_ckpt = _checkpoint_x(d)
+    original = DirichletToNeumann.displacement_of
+    rng = np.random.default_rng(0)
+    monkeypatch.setattr(DirichletToNeumann, "displacement_of", lambda self, f: (
+        lambda w: w * (1.0 + 2e-14 * rng.standard_normal(w.shape)))(original(self, f)))
+    _pure_replay(md, EstimateOptions(), d, 4, x_ckpt, before)
 
 
 @contextlib.contextmanager

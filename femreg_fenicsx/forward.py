@@ -338,6 +338,13 @@ class ForwardProblem:
         krylov_rtol, krylov_max_it: Tolerance and iteration cap of the ``"krylov"`` route.
         krylov_refactor_its: When a kept-factorization CG solve needed more iterations than
             this, the next solve at a new E refactorizes first.
+        krylov_refactor_budget: Likewise once the CG solves on one factorization have taken
+            more iterations than this in all (None: no limit). Each iteration costs about a
+            triangular solve, a factorization 30–70 of them (4k–134k dofs, measured), and
+            CG on a factorization made near the current E needs fewer iterations: renting
+            up to the price of buying keeps the cost within twice the best choice made in
+            hindsight. Measured on a Table 1 case at 40k dofs: CG iterations 757 → 314,
+            factorizations 1 → 4, solve time in the iterations 59 → 40 s.
         residual_tol: Largest accepted normwise backward error |K x − b|∞ / (|K|∞ |x|∞ +
             |b|∞) of a solve (default 1e-10 for direct solvers, which may take up to
             ``REFINEMENT_STEPS`` steps of iterative refinement to meet it, and 100 ×
@@ -385,7 +392,8 @@ class ForwardProblem:
                  solver: str = "mumps", petsc_options: Mapping[str, object] | None = None,
                  options_prefix: str = "femreg_forward_", reuse: str = "refactor",
                  krylov_rtol: float = 1e-12, krylov_max_it: int = 30,
-                 krylov_refactor_its: int = 12, floating: str = "support",
+                 krylov_refactor_its: int = 12, krylov_refactor_budget: int | None = 60,
+                 floating: str = "support",
                  residual_tol: float | None = None) -> None:
         kind = scene.discretization if discretization is None else discretization
         if floating not in FLOATING:
@@ -528,6 +536,8 @@ class ForwardProblem:
         self.reuse = reuse
         self._krylov = self._make_krylov(krylov_rtol, krylov_max_it) if reuse == "krylov" else None
         self._krylov_refactor_its = krylov_refactor_its
+        self._krylov_budget = krylov_refactor_budget
+        self._krylov_rent = 0  # CG iterations on the kept factorization since it was made
         self._krylov_stale = False  # the last CG solve was slow: refactorize at the next E
         self._krylov_E: np.ndarray | None = None  # E of the last CG solve
         self.treatment = self._describe()
@@ -603,7 +613,9 @@ class ForwardProblem:
 
         class _KeptLU:
             def apply(self, pc: PETSc.PC, x: PETSc.Vec, y: PETSc.Vec) -> None:
-                fwd._lu_solve(x, y)
+                # no backward-error check per application: CG's own stopping test is on the
+                # true residual of K(E_new) (measured: 768 checks, 2.2 s of a 133 s estimate)
+                fwd._ksp_solve(fwd._support_rhs(x), y)
 
         # CG for the positive (semi-)definite K; GMRES for the indefinite mixed u–p system
         # (with the kept factorization of K(E_old) as preconditioner both converge in a few
@@ -765,6 +777,7 @@ class ForwardProblem:
         self._fact_E = self._E.copy()
         self._fact_version = self._version
         self._krylov_stale = False
+        self._krylov_rent = 0
         if self.floating_treatment == "null-pivots":
             F = self.ksp.getPC().getFactorMatrix()
             self.null_pivots = int(F.getMumpsInfog(28))
@@ -846,12 +859,7 @@ class ForwardProblem:
 
     def _lu_solve(self, b: PETSc.Vec, x: PETSc.Vec) -> None:
         """x = (kept factorization)⁻¹ b; with a 3-2-1 support the pinned rows get b = 0."""
-        if self.floating_treatment == "support":
-            b.copy(self._work)
-            arr = self._work.getArray()
-            arr[self._pins_local] = 0.0
-            self._work.stateIncrease()  # (raw writes keep PETSc's cached norms)
-            b = self._work
+        b = self._support_rhs(b)
         self._ksp_solve(b, x)
         singular = self.floating and self.floating_treatment != "support"
         if self.solver in DIRECT:
@@ -870,6 +878,17 @@ class ForwardProblem:
                 self.stats.refinements += 1
         self.check_residual(self._K_fact, x, b, "solve", singular=singular,
                             A_norm=self._K_fact_norm)
+
+    def _support_rhs(self, b: PETSc.Vec) -> PETSc.Vec:
+        """b for the kept factorization: with a 3-2-1 support, a copy with the pinned rows
+        zero (in a work vector), else b itself."""
+        if self.floating_treatment != "support":
+            return b
+        b.copy(self._work)
+        arr = self._work.getArray()
+        arr[self._pins_local] = 0.0
+        self._work.stateIncrease()  # (raw writes keep PETSc's cached norms)
+        return self._work
 
     #: iterative-refinement steps a direct solve may take to meet ``residual_tol``
     REFINEMENT_STEPS = 3
@@ -927,7 +946,9 @@ class ForwardProblem:
         its = self._krylov.getIterationNumber()
         ok = self._krylov.getConvergedReason() > 0
         self._krylov_E = self._E.copy()
-        self._krylov_stale = its > self._krylov_refactor_its
+        self._krylov_rent += its
+        self._krylov_stale = its > self._krylov_refactor_its or (
+            self._krylov_budget is not None and self._krylov_rent > self._krylov_budget)
         self.stats.krylov_s += time.perf_counter() - t0
         self.stats.krylov_iterations += its
         if ok:

@@ -279,6 +279,47 @@ def test_krylov_gradient_equals_refactor(msh, sphere_mesh, sphere_rf, truth, x0)
         fp.destroy()
 
 
+def test_krylov_refactorization_budget(msh, sphere_mesh, sphere_rf, truth, x0):
+    """reuse="krylov" with a budget: once the CG solves on one factorization have taken more
+    iterations than ``krylov_refactor_budget`` in all, the next new E refactorizes first
+    (and the rent starts again); without one (None) every E change stays on CG. Φ and ∇Φ
+    are the refactorization's to solver tolerance either way."""
+    counts = {}
+    for budget in (None, 6):
+        fp = ForwardProblem(sphere_scene(msh), sphere_mesh(H), reuse="krylov",
+                            krylov_refactor_budget=budget, options_prefix="test_budget_")
+        try:
+            rf = ReducedFunctional(fp, truth[0])
+            rf.gradient(x0)
+            facts, its = [], []
+            for k in range(1, 6):
+                x1 = x0.copy()
+                x1[rf.E_slice] *= 1.0 + 0.02 * k
+                phi_k, g_k = rf.value_and_gradient(x1)
+                facts.append(fp.stats.factorizations)
+                its.append(fp.stats.krylov_iterations)
+                phi_r, g_r = sphere_rf.value_and_gradient(x1)
+                assert abs(phi_k - phi_r) <= 1e-10 * phi_r
+                assert rel_diff(g_k, g_r) <= 1e-9
+            assert fp.stats.krylov_fallbacks == 0
+            counts[budget] = (facts, its)
+        finally:
+            fp.destroy()
+    facts, its = counts[None]
+    assert facts == [1] * 5  # the first factorization serves every E
+    facts, its = counts[6]
+    assert facts[-1] > 1, counts
+    # a refactorization happens exactly after the rent passed the budget
+    rent, n = 0, 1
+    prev_its = 0
+    for f, i in zip(facts, its):
+        if f > n:  # refactorized at this E: the rent before it had passed the budget
+            assert rent > 6, (facts, its)
+            n, rent = f, 0
+        rent += i - prev_its
+        prev_its = i
+
+
 def test_one_adjoint_per_gradient(sphere_rf, x0):
     """One forward and one adjoint solve per new x, whatever the number of controls (here
     ~1400); repeated calls at the same x are served from the cache; E changes cost one

@@ -792,7 +792,7 @@ class _Variables:
 class _RememberingDtN:
     """The Dirichlet-to-Neumann map S of a trial, remembering the last force-node
     displacements it mapped: ``displacement_of(S w)`` returns that w exactly and without a
-    solve. An alternating run needs it: its F block starts from the forces the previous
+    solve, and so does ``apply`` of a w it has mapped. An alternating run needs it: its F block starts from the forces the previous
     blocks left, while the forward problem is no longer at the E of S (which
     :meth:`DirichletToNeumann.displacement_of` needs)."""
 
@@ -801,6 +801,11 @@ class _RememberingDtN:
         self._pairs: list[tuple[np.ndarray, np.ndarray]] = []
 
     def apply(self, w: np.ndarray) -> np.ndarray:
+        # the stopping rule maps the gradient the last evaluation mapped already (one DtN
+        # solve per iteration saved)
+        for fk, wk in reversed(self._pairs):
+            if np.array_equal(wk, w):
+                return fk.copy()
         f = self.dtn.apply(w)
         self._pairs.append((f.copy(), np.array(w, dtype=float, copy=True)))
         del self._pairs[:-self.keep]

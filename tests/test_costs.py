@@ -183,3 +183,36 @@ def test_estimate_counts_every_solve(sphere_mesh, monkeypatch):
         t["solves"] + t["refinements"] + kinds["dtn"] + kinds["prescribed"]
     assert e1["MatLUFactorNum"] - e0["MatLUFactorNum"] == t["factorizations"]
     assert t["factorizations"] > t["factorizations_dtn"] + t["factorizations_prescribed"]
+
+
+def test_no_resolve_when_map_solves_differ_in_last_bits(sphere_mesh, monkeypatch):
+    """On several ranks a Dirichlet-to-Neumann solve of the same right-hand side differs
+    from run to run in its last bits. The accepted iterate's controls are mapped again from
+    its variables (forces = S w), and came out a few ulps off the point just evaluated:
+    the reduced functional's cache missed and every iteration paid one more forward and
+    adjoint solve (measured on 2 ranks at 40k dofs: 77 forward solves for 35 iterations,
+    against 42 on 1 rank). Simulated serially (each map application perturbed by ~1e-15
+    relative): the counts stay those of the unperturbed run."""
+    md = sphere_mesh(H)
+    scene = meshmod.two_spheres_scene(E_inner=200.0, mesh_size=H)
+    targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75)
+
+    def run():
+        fp = ForwardProblem(scene, md)
+        rf = ReducedFunctional(fp, targets)
+        try:
+            res = estimate(rf, EstimateOptions(max_iterations=40))
+            return res, rf.n_forward, rf.n_adjoint
+        finally:
+            fp.destroy()
+
+    exact, n_fwd, n_adj = run()
+    rng = np.random.default_rng(3)
+    orig = DirichletToNeumann.apply
+    monkeypatch.setattr(DirichletToNeumann, "apply", lambda self, w: (
+        lambda f: f * (1.0 + 1e-15 * rng.standard_normal(f.shape)))(orig(self, w)))
+    noisy, m_fwd, m_adj = run()
+    assert exact.reason == noisy.reason == "converged"
+    assert abs(noisy.iterations - exact.iterations) <= 2, (noisy.iterations, exact.iterations)
+    assert exact.iterations > 10
+    assert m_fwd <= n_fwd + 3 and m_adj <= n_adj + 3, (m_fwd, n_fwd, m_adj, n_adj)

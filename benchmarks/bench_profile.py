@@ -76,11 +76,12 @@ def _cumulative(stats: pstats.Stats, entries: list[tuple[str, str]]) -> float:
     return total
 
 
-def run_case(md, h: float, true_E: float, initial_E: float, budget: int | None) -> dict:
+def run_case(md, h: float, true_E: float, initial_E: float, budget: int | None,
+             solver: str = "mumps") -> dict:
     t0 = time.perf_counter()
     scene = mesh.two_spheres_scene(E_inner=initial_E, mesh_size=h)
     targets = synthetic_targets(scene, md, E_true={"inner": true_E}, inward=0.75)
-    fp = ForwardProblem(scene, md, reuse="krylov", krylov_refactor_budget=budget)
+    fp = ForwardProblem(scene, md, reuse="krylov", krylov_refactor_budget=budget, solver=solver)
     rf = ReducedFunctional(fp, targets)
     t_setup = time.perf_counter() - t0
     marks: list[tuple[float, dict]] = []
@@ -123,7 +124,8 @@ def markdown(res: dict) -> str:
     m = res["machine"]
     lines = [f"# Where an estimate's time goes ({res['env']})", "",
              f"Table 1 case true E = {res['true_E']:g} from {res['initial_E']:g}, mesh size "
-             f"{res['mesh_size']}, {res['runs'][0]['dofs']} dofs, {m['ranks']} rank(s); "
+             f"{res['mesh_size']}, {res['runs'][0]['dofs']} dofs, {m['ranks']} rank(s), "
+             f"{res.get('solver', 'mumps')}; "
              f"{m['machine'].get('cpu_model')}, git {m.get('git_commit')}, {m['date']}; "
              "seconds are wall clock, max over ranks.", ""]
     hdr = ["refactorization budget", "iterations", "error", "CG iterations in the iterations",
@@ -158,7 +160,7 @@ def plot(res: dict, path: Path) -> None:
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     runs = res["runs"]
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig, ax = plt.subplots(figsize=(9.5, 3.6))
     left = np.zeros(len(runs))
     for p in PARTS:
         v = np.array([r["parts"][p] for r in runs])
@@ -169,7 +171,7 @@ def plot(res: dict, path: Path) -> None:
     m = res["machine"]
     ax.set_title(f"{runs[0]['dofs']} dofs, {m['ranks']} rank(s), {res['env']}, "
                  f"git {m.get('git_commit')}", fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -183,10 +185,14 @@ def main() -> None:
     p.add_argument("--initial-E", type=float, default=200.0)
     p.add_argument("--budgets", default="none,60",
                    help="comma-separated krylov_refactor_budget values ('none': no limit)")
+    p.add_argument("--solver", default="mumps", choices=["mumps", "mumps-cholesky"],
+                   help="K's direct solver (file tag -cholesky for LDLᵀ)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     p.add_argument("--report-only", action="store_true")
     args = p.parse_args()
     env = default_env()
+    if args.solver == "mumps-cholesky":
+        env += "-cholesky"
     stem = args.out / f"profile_{env}"
     if args.report_only:
         rerender(stem, markdown, plot)
@@ -194,12 +200,13 @@ def main() -> None:
     h = 0.6 if args.quick else args.mesh_size
     budgets = [None if b.strip().lower() == "none" else int(b) for b in args.budgets.split(",")]
     md = mesh.two_spheres(comm, mesh_size=h)
-    runs = [run_case(md, h, args.true_E, args.initial_E, b) for b in budgets]
-    res = {"env": env, "machine": machine_info(), "mesh_size": h, "true_E": args.true_E,
+    runs = [run_case(md, h, args.true_E, args.initial_E, b, args.solver) for b in budgets]
+    res = {"env": env, "machine": machine_info(), "mesh_size": h, "solver": args.solver,
+           "true_E": args.true_E,
            "initial_E": args.initial_E, "runs": runs}
     # the 1-rank file beside a several-rank run: speedup per part of the last variant
     if comm.size > 1:
-        serial = args.out / f"profile_{env.rsplit('-np', 1)[0]}.json"
+        serial = args.out / f"profile_{env.replace(f'-np{comm.size}', '')}.json"
         if serial.is_file():
             ser = json.loads(serial.read_text())
             a = next((r for r in ser["runs"] if r["budget"] == runs[-1]["budget"]

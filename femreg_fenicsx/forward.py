@@ -890,6 +890,10 @@ class ForwardProblem:
         self._work.stateIncrease()  # (raw writes keep PETSc's cached norms)
         return self._work
 
+    #: :meth:`tangent_solve` solves with K(E) itself, the matrix the Dirichlet-to-Neumann map
+    #: constrains (a nonlinear law's tangent is another matrix)
+    tangent_is_K = True
+
     #: iterative-refinement steps a direct solve may take to meet ``residual_tol``
     REFINEMENT_STEPS = 3
 
@@ -1368,6 +1372,37 @@ class DirichletToNeumann:
         fp.check_residual(self.KD, self._u, b, "Dirichlet-to-Neumann solve")
         self.K0.mult(self._u, self._r)
         return fp.reaction_forces(self._r)
+
+    def extension(self) -> PETSc.Vec:
+        """E w for the w of the last :meth:`apply`: the displacement field that holds the
+        force nodes at w with no other load (K(E₀) E w = B D w), a new vector (no solve)."""
+        if self._last_w is None:
+            raise SolverError("DirichletToNeumann.extension: no apply yet")
+        return self._u.copy()
+
+    def extension_transpose(self, g: PETSc.Vec) -> np.ndarray:
+        """Eᵀ g as a global force-node vector (3 N_force,): the adjoint of w ↦ E w (for P1,
+        g_f − K_fi K_ii⁻¹ g_i on the force dofs), one solve with KD. ``g`` must be zero on
+        the scene's fixed dofs (an adjoint right-hand side). Collective."""
+        fp = self.fp
+        b = g.copy()
+        arr = b.getArray()
+        g_f = arr[self._rows].copy()
+        arr[self._rows] = 0.0
+        b.stateIncrease()
+        z = b.duplicate()
+        self.solve(b, z)
+        fp.check_residual(self.KD, z, b, "Dirichlet-to-Neumann transpose solve")
+        self.K0.mult(z, b)
+        out = b.duplicate()
+        out.set(0.0)
+        oa = out.getArray()
+        oa[self._rows] = g_f - b.getArray(readonly=True)[self._rows]
+        out.stateIncrease()
+        res = fp.restrict_to_forces(out)
+        for v in (b, z, out):
+            v.destroy()
+        return res
 
     def derivative(self, j: int, name: str = "E", *, w: np.ndarray | None = None,
                    du: PETSc.Vec | None = None) -> np.ndarray:

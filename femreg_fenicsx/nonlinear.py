@@ -89,6 +89,8 @@ class HyperelasticProblem(ForwardProblem):
             element and ``reuse="krylov"`` are for linear laws).
     """
 
+    tangent_is_K = False  # the tangent at the state, not the DtN map's K at u = 0
+
     def __init__(self, scene: Scene, meshdata: MeshData, *,
                  energy: StrainEnergy | str | None = None, rtol: float = 1e-12,
                  atol: float = 1e-14, max_iterations: int = 25, max_halvings: int = 6,

@@ -226,6 +226,10 @@ class _NodalJacobian:
             if nq > 0.0:
                 self._Q.append(q / nq)
         self.dtn = fp.dirichlet_to_neumann() if rf.n_F else None
+        # P1 with K as its own tangent: the response to w is the DtN solve's own field E w
+        # (K⁺ B D w = E w less its rigid-body part on a floating scene): one solve per
+        # application instead of a DtN solve and a tangent solve, likewise the transpose
+        self.direct = bool(fp.disc.is_p1 and fp.tangent_is_K)
 
     def dot(self, a: np.ndarray, b: np.ndarray) -> float:
         """a · b of two residual-space vectors (summed over ranks)."""
@@ -245,6 +249,14 @@ class _NodalJacobian:
 
     def A(self, y: np.ndarray) -> np.ndarray:
         fp, rf = self.fp, self.rf
+        if self.direct:
+            self.dtn.apply(y)
+            u = self.dtn.extension()
+            if fp.floating:  # K⁺ B D y: the solution orthogonal to the rigid modes
+                fp.project_rigid(u)
+            out = self.to_res(u)
+            u.destroy()
+            return self.proj(out)
         b = fp.force_vector(rf.project_forces(self.dtn.apply(y)))
         du = fp.tangent_solve(b)
         b.destroy()
@@ -265,6 +277,12 @@ class _NodalJacobian:
             k += m
         g3[rf._fixed_owned] = 0.0
         g = fp.adjoint_rhs(garr)
+        if self.direct:
+            if fp.floating:
+                fp.project_rigid(g)
+            out = self.dtn.extension_transpose(g)
+            g.destroy()
+            return out
         lam = fp.adjoint(g)
         rf.n_adjoint += 1
         g.destroy()

@@ -84,6 +84,43 @@ def test_nodal_jacobian_transpose_columns_and_ridge(box_mesh):
     fp.destroy()
 
 
+@pytest.mark.parametrize("scene_kind", ["box", "spheres"])
+def test_nodal_jacobian_direct_path_is_the_two_solve_one(scene_kind, box_mesh, sphere_mesh):
+    """P1: A and Aᵀ through the DtN solve's own field E w (one solve each) equal the DtN
+    map followed by a tangent (resp. an adjoint) solve (two each) to rounding, on a fixed
+    scene (the box) and a floating one (the spheres: E w less its rigid-body part)."""
+    comm = MPI.COMM_WORLD
+    if scene_kind == "box":
+        rf = _box_rf(box_mesh, 10.0)
+        x = rf.join([10.0], initial_forces(rf))
+    else:
+        md = sphere_mesh(0.8)
+        scene = meshmod.two_spheres_scene(E_inner=200.0, mesh_size=0.8)
+        targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75)
+        rf = ReducedFunctional(ForwardProblem(scene, md), targets)
+        x = rf.initial_controls().copy()
+        x[rf.F_slice] = initial_forces(rf)
+    fp = rf.fp
+    try:
+        op = _NodalJacobian(rf, x)
+        assert op.direct
+        y = np.random.default_rng(7).normal(size=rf.n_F)
+        rho = np.random.default_rng(100 + comm.rank).normal(size=op.r_cur.size)
+        s0 = dict(fp.stats.as_dict())
+        a1, t1 = op.A(y), op.AT(rho)
+        s1 = dict(fp.stats.as_dict())
+        assert s1["solves_total"] - s0["solves_total"] == 2  # one DtN solve each
+        op.direct = False
+        a0, t0 = op.A(y), op.AT(rho)
+        s2 = dict(fp.stats.as_dict())
+        assert s2["solves_total"] - s1["solves_total"] == 4
+        assert math.sqrt(op.dot(a1 - a0, a1 - a0)) <= 1e-10 * math.sqrt(op.dot(a0, a0))
+        assert np.linalg.norm(t1 - t0) <= 1e-10 * np.linalg.norm(t0)
+        op.destroy()
+    finally:
+        fp.destroy()
+
+
 def test_nodal_valley_on_the_box_is_reported(box_mesh):
     """From E 10 (true 30) with nodal forces the optimizer stops 'converged' well short of
     the truth (measured 25.39, −15 %): the forces trade off with E. The result now says

@@ -203,8 +203,9 @@ def residual_noise_estimate(phi: float, n_residuals: int, n_params: int) -> floa
 
 class _NodalJacobian:
     """The Gauss–Newton Jacobian of the distance residuals at x with respect to the
-    force-node displacements w, applied matrix-free (a Dirichlet-to-Neumann map at the
-    current E, then a tangent solve; the rigid columns projected out exactly): :meth:`A`
+    force-node displacements w, applied matrix-free (for P1 with a linear law the field
+    E w of a Dirichlet-to-Neumann solve at the current E, one solve; else that map and then
+    a tangent solve; the rigid columns projected out exactly): :meth:`A`
     maps a global w to this rank's residual rows, :meth:`AT` back. Residual-space vectors
     hold this rank's owned moving vertices (:meth:`dot` sums over ranks). For
     :meth:`ReducedFunctional.profiled_nodal`; owns a DtN factorization (:meth:`destroy`).
@@ -857,8 +858,8 @@ class ReducedFunctional:
         parameter's response with w held. An E that only a force pattern much larger than
         τ could compensate keeps its curvature (std ≈ σ/√S); one that a pattern of size τ
         compensates gets std ≈ τ / |y| whatever the noise (y the pattern per unit ln E).
-        Solved per parameter by damped CGLS (a tangent, an adjoint and two DtN solves per
-        iteration), stopped when ten iterations lower the objective by < ``rtol`` of it;
+        Solved per parameter by damped CGLS (two DtN solves per iteration for P1 with a
+        linear law, see :class:`_NodalJacobian`; else a tangent, an adjoint and two DtN), stopped when ten iterations lower the objective by < ``rtol`` of it;
         ``converged`` False means S is an upper bound. ``step``: the profiled Gauss–Newton
         step −S⁻¹ (I − P)J_pᵀ r. Costs one factorization (the DtN map). Collective.
         """

@@ -343,8 +343,8 @@ class ForwardProblem:
             triangular solve, a factorization 30–70 of them (4k–134k dofs, measured), and
             CG on a factorization made near the current E needs fewer iterations: renting
             up to the price of buying keeps the cost within twice the best choice made in
-            hindsight. Measured on a Table 1 case at 40k dofs: CG iterations 757 → 314,
-            factorizations 1 → 4, solve time in the iterations 59 → 40 s.
+            hindsight. Measured on a Table 1 case at 40k dofs (``bench_profile.py``): CG
+            iterations 757 → 314, refactorizations 0 → 4, the estimate 112 → 98 s.
         residual_tol: Largest accepted normwise backward error |K x − b|∞ / (|K|∞ |x|∞ +
             |b|∞) of a solve (default 1e-10 for direct solvers, which may take up to
             ``REFINEMENT_STEPS`` steps of iterative refinement to meet it, and 100 ×

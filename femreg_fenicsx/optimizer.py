@@ -792,8 +792,10 @@ class _Variables:
 class _RememberingDtN:
     """The Dirichlet-to-Neumann map S of a trial, remembering the last force-node
     displacements it mapped: ``displacement_of(S w)`` returns that w exactly and without a
-    solve, and so does ``apply`` of a w it has mapped. An alternating run needs it: its F block starts from the forces the previous
-    blocks left, while the forward problem is no longer at the E of S (which
+    solve, and so does ``apply`` of a w it has mapped (on several ranks a fresh solve
+    differs in the last bits, and the reduced functional's cache would miss). An
+    alternating run needs it: its F block starts from the forces the previous blocks left,
+    while the forward problem is no longer at the E of S (which
     :meth:`DirichletToNeumann.displacement_of` needs)."""
 
     def __init__(self, dtn: DirichletToNeumann, keep: int = 64) -> None:

@@ -859,7 +859,8 @@ class ReducedFunctional:
         τ could compensate keeps its curvature (std ≈ σ/√S); one that a pattern of size τ
         compensates gets std ≈ τ / |y| whatever the noise (y the pattern per unit ln E).
         Solved per parameter by damped CGLS (two DtN solves per iteration for P1 with a
-        linear law, see :class:`_NodalJacobian`; else a tangent, an adjoint and two DtN), stopped when ten iterations lower the objective by < ``rtol`` of it;
+        linear law, see :class:`_NodalJacobian`; else a tangent, an adjoint and two DtN),
+        stopped when ten iterations lower the objective by < ``rtol`` of it;
         ``converged`` False means S is an upper bound. ``step``: the profiled Gauss–Newton
         step −S⁻¹ (I − P)J_pᵀ r. Costs one factorization (the DtN map). Collective.
         """

@@ -115,7 +115,7 @@ def run_case(md, h: float, true_E: float, initial_E: float, budget: int | None,
                       "iterations": tmax(last[0] - first[0]),
                       "after the stop": tmax(t_end - last[0])},
            "estimate_s": total, "parts": parts,
-           "stats": {k: v for k, v in st.items()}, "iteration_stats": it_stats}
+           "stats": dict(st), "iteration_stats": it_stats}
     fp.destroy()
     return out
 

@@ -1345,10 +1345,17 @@ class DirichletToNeumann:
         self._w = self.K0.createVecLeft()
         self._r = self.K0.createVecLeft()
         self._u = self.K0.createVecLeft()
-        self._last_w: np.ndarray | None = None  # the w of the last apply (self._u solves it)
+        self._last_w: np.ndarray | None = None  # the w self._u holds the force nodes at
 
     def apply(self, w: np.ndarray) -> np.ndarray:
         """f = D w for a global force-node displacement vector w (3 N_force,)."""
+        self._held_solve(w)
+        self.K0.mult(self._u, self._r)
+        return self.fp.reaction_forces(self._r)
+
+    def _held_solve(self, w: np.ndarray) -> None:
+        """self._u = E w, the displacement field holding the force nodes at w with no other
+        load (one solve with KD); remembers w. Collective."""
         fp = self.fp
         w = np.asarray(w, dtype=np.float64)
         if w.shape != (fp.n_force_controls,):
@@ -1370,20 +1377,18 @@ class DirichletToNeumann:
         b.stateIncrease()
         self.solve(b, self._u)
         fp.check_residual(self.KD, self._u, b, "Dirichlet-to-Neumann solve")
-        self.K0.mult(self._u, self._r)
-        return fp.reaction_forces(self._r)
 
-    def extension(self) -> PETSc.Vec:
-        """E w for the w of the last :meth:`apply`: the displacement field that holds the
-        force nodes at w with no other load (K(E₀) E w = B D w), a new vector (no solve)."""
-        if self._last_w is None:
-            raise SolverError("DirichletToNeumann.extension: no apply yet")
+    def extension(self, w: np.ndarray) -> PETSc.Vec:
+        """E w: the displacement field that holds the force nodes at w with no other load
+        (K(E₀) E w = B D w), a new vector; one solve. Collective."""
+        self._held_solve(w)
         return self._u.copy()
 
     def extension_transpose(self, g: PETSc.Vec) -> np.ndarray:
-        """Eᵀ g as a global force-node vector (3 N_force,): the adjoint of w ↦ E w (for P1,
-        g_f − K_fi K_ii⁻¹ g_i on the force dofs), one solve with KD. ``g`` must be zero on
-        the scene's fixed dofs (an adjoint right-hand side). Collective."""
+        """Eᵀ g as a global force-node vector (3 N_force,): for P1 (whose force-node values
+        are dof entries) the adjoint of w ↦ E w, g_f − K_fi K_ii⁻¹ g_i on the force dofs;
+        one solve with KD. ``g`` must be zero on the scene's fixed dofs (an adjoint
+        right-hand side). Collective."""
         fp = self.fp
         b = g.copy()
         arr = b.getArray()
@@ -1394,14 +1399,13 @@ class DirichletToNeumann:
         self.solve(b, z)
         fp.check_residual(self.KD, z, b, "Dirichlet-to-Neumann transpose solve")
         self.K0.mult(z, b)
-        out = b.duplicate()
-        out.set(0.0)
-        oa = out.getArray()
-        oa[self._rows] = g_f - b.getArray(readonly=True)[self._rows]
-        out.stateIncrease()
-        res = fp.restrict_to_forces(out)
-        for v in (b, z, out):
-            v.destroy()
+        z.set(0.0)  # z now holds the result on the force dofs
+        za = z.getArray()
+        za[self._rows] = g_f - b.getArray(readonly=True)[self._rows]
+        z.stateIncrease()
+        res = fp.restrict_to_forces(z)
+        b.destroy()
+        z.destroy()
         return res
 
     def derivative(self, j: int, name: str = "E", *, w: np.ndarray | None = None,
@@ -1417,7 +1421,7 @@ class DirichletToNeumann:
             raise SolverError("DirichletToNeumann.derivative needs the forward problem at "
                               f"E0 = {self.E0}, it is at {fp.E}")
         if w is not None and not np.array_equal(w, self._last_w):
-            self.apply(w)
+            self._held_solve(w)
         y = fp.dK_u(j, self._u, name=name)
         b = y.copy()
         b.scale(-1.0)

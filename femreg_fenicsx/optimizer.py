@@ -430,7 +430,8 @@ class _EvalLog:
 
     Events, in the order the optimizer made them: ``trial`` (a trial's start: its x and
     iteration count), ``scales`` (s_len, s_f, s_phi, s_c, s_theta, h_c), ``start`` (a
-    block's starting z), ``eval`` (the z
+    block's starting z), ``e_scale`` / ``f_scale`` (an alternating block's scales of ln E
+    and whitening of the force coefficients), ``eval`` (the z
     L-BFGS-B asked for, the scaled Φ and ∇Φ it got), ``decide`` (a stopping-rule answer)
     and ``value`` (a Φ the alternation compared). Each is a frame (magic, length, CRC-32,
     JSON header + float64 arrays) appended, flushed and fsync'ed by rank 0, so a run
@@ -561,21 +562,20 @@ class _EvalLog:
                  (bool(v) if isinstance(v, np.bool_) else float(v)))
         return v
 
-    def start(self, compute: Callable[[], np.ndarray]) -> np.ndarray:
-        """A block's starting z: recorded in replay, else ``compute()`` recorded. z0 maps
-        the forces through a Dirichlet-to-Neumann solve, which on several ranks differs from
-        run to run in its last bits; L-BFGS-B's iterates (E among them) are bitwise the
-        recorded ones only from the recorded z0. A log without ``start`` events (an older
-        femreg) replays from the recomputed one, as it did."""
-        if self.replaying and self.events[self.pos]["tag"] != "start":
+    def recorded(self, tag: str, key: str, compute: Callable[[], np.ndarray], *,
+                 optional: bool = False) -> np.ndarray:
+        """A recorded array (the ``key`` array of a ``tag`` event) in replay, else
+        ``compute()`` recorded (flattened; the caller reshapes). ``optional``: an event
+        older logs lack — their replay recomputes it instead of diverging."""
+        if optional and self.replaying and self.events[self.pos]["tag"] != tag:
             return compute()
-        ev = self.peek("start")
+        ev = self.peek(tag)
         if ev is not None:
             self.advance()
-            return ev["z"].copy()
-        z0 = compute()
-        self.put("start", {"z": z0})
-        return z0
+            return ev[key].copy()
+        v = compute()
+        self.put(tag, {key: v})
+        return v
 
 
 def _same_point(a: np.ndarray, b: np.ndarray) -> bool:
@@ -1468,16 +1468,14 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             # is the Gauss–Newton step (measured on Table 1 at 0.6: 94 instead of 121
             # iterations on four cases; recorded for an exact resume). No step left to take:
             # the block is done
-            ev = elog.peek("e_scale")
-            if ev is not None:
-                s_E = ev["s"].copy()
-                elog.advance()
-            else:
+            def e_scales() -> np.ndarray:
                 st, curv = _following_steps(rf, held, dtns, x_base)
-                s_E = np.where(st < opts.lnE_step_tol, 0.0,
-                               np.sqrt(s_phi / np.maximum(curv, 1e-300)))
-                log.debug("E block: Gauss-Newton steps %s, scales %s", st, s_E)
-                elog.put("e_scale", {"s": s_E})
+                s = np.where(st < opts.lnE_step_tol, 0.0,
+                             np.sqrt(s_phi / np.maximum(curv, 1e-300)))
+                log.debug("E block: Gauss-Newton steps %s, scales %s", st, s)
+                return s
+
+            s_E = elog.recorded("e_scale", "s", e_scales)
             if not np.any(s_E):
                 return x_base, 0, "block done"
             s_E = np.where(s_E > 0, s_E, np.max(s_E))
@@ -1487,13 +1485,9 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             # start (m re-solves): L-BFGS-B's first step is then the Gauss–Newton step of the
             # block, where restarted memory otherwise crawls along the directions the
             # targets barely see (sideways on a flat face)
-            ev = elog.peek("f_scale")
-            if ev is not None:
-                T_F = ev["T"].reshape(basis.shape[1], basis.shape[1]).copy()
-                elog.advance()
-            else:
-                T_F = _whitening(rf, x_base, s_f * basis_forces(dtns.at(x_base)), s_phi)
-                elog.put("f_scale", {"T": T_F})
+            T_F = elog.recorded("f_scale", "T", lambda: _whitening(
+                rf, x_base, s_f * basis_forces(dtns.at(x_base)), s_phi)).reshape(
+                    basis.shape[1], basis.shape[1])
         var = _Variables(rf, block, scaled, s_f, s_c,
                          dtns.at(x_base) if held_mode else dtn, basis, s_theta, s_E, T_F)
         state = {"x": x_base.copy(), "n": 0}
@@ -1558,7 +1552,12 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
 
         try:
             res = scipy.optimize.minimize(
-                fun, elog.start(lambda: var.z_of(x_base)), jac=True, method="L-BFGS-B",
+                # the block's starting z recorded: it maps the forces through a DtN solve,
+                # which on several ranks differs from run to run in its last bits, and
+                # L-BFGS-B's iterates (E among them) are bitwise the recorded ones only from
+                # the recorded z0 (logs of an older femreg recompute it, as they did)
+                fun, elog.recorded("start", "z", lambda: var.z_of(x_base), optional=True),
+                jac=True, method="L-BFGS-B",
                 bounds=var.bounds(E_min, opts.parameter_bounds),
                 callback=callback,
                 options={"maxiter": maxiter, "maxcor": opts.maxcor, "ftol": 0.0, "gtol": 0.0,

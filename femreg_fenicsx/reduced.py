@@ -251,8 +251,7 @@ class _NodalJacobian:
     def A(self, y: np.ndarray) -> np.ndarray:
         fp, rf = self.fp, self.rf
         if self.direct:
-            self.dtn.apply(y)
-            u = self.dtn.extension()
+            u = self.dtn.extension(y)
             if fp.floating:  # K⁺ B D y: the solution orthogonal to the rigid modes
                 fp.project_rigid(u)
             out = self.to_res(u)

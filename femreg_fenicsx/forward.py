@@ -72,7 +72,7 @@ from femreg_fenicsx.nodes import (
     node_set,
     surface_triangles,
 )
-from femreg_fenicsx.scene import LOCKING_NU, Scene, is_real
+from femreg_fenicsx.scene import LOCKING_NU, Scene, is_integer, is_real
 
 __all__ = ["DirichletToNeumann", "ForwardProblem", "SOLVERS", "rigid_body_modes"]
 
@@ -309,6 +309,22 @@ def _counted(kind: str) -> Callable[[Callable[..., T]], Callable[..., T]]:
     return wrap
 
 
+def _check_krylov(rtol: object, max_it: object, refactor_its: object,
+                  budget: object) -> None:
+    """Refuse kept-factorization CG settings that are not what their docs promise."""
+    def count(name: str, v: object, *, none: bool = False, least: int = 0) -> None:
+        if none and v is None:
+            return
+        if not is_integer(v) or v < least:
+            raise SceneError(f"{name} = {v!r}, expected an integer >= {least}"
+                             + (" or None (no limit)" if none else ""))
+    if not (is_real(rtol) and 0 < rtol < 1):
+        raise SceneError(f"krylov_rtol = {rtol!r}, expected a number in (0, 1)")
+    count("krylov_max_it", max_it, least=1)
+    count("krylov_refactor_its", refactor_its)
+    count("krylov_refactor_budget", budget, none=True)
+
+
 class ForwardProblem:
     """Linear elasticity K(E) u = F on a scene's mesh, with a kept factorization.
 
@@ -404,6 +420,7 @@ class ForwardProblem:
             raise SceneError("solver = 'cg-hypre': this PETSc has no hypre; use 'cg-gamg'")
         if reuse not in ("refactor", "krylov"):
             raise SceneError(f"reuse = {reuse!r}, expected 'refactor' or 'krylov'")
+        _check_krylov(krylov_rtol, krylov_max_it, krylov_refactor_its, krylov_refactor_budget)
         if reuse == "krylov" and solver not in DIRECT:
             raise SceneError(f"reuse = 'krylov' needs a direct solver {DIRECT}, got {solver!r}")
         if kind == "P2-P1" and solver not in DIRECT:

@@ -316,6 +316,27 @@ def test_swapped_targets(box_scene, box_mesh):
     fp.destroy()
 
 
+@pytest.mark.parametrize("kwargs, needle", [
+    ({"krylov_refactor_budget": -1}, r"krylov_refactor_budget = -1, expected an integer >= 0"),
+    ({"krylov_refactor_budget": 2.5}, r"krylov_refactor_budget = 2.5, expected an integer"),
+    ({"krylov_refactor_its": True}, r"krylov_refactor_its = True, expected an integer >= 0"),
+    ({"krylov_max_it": 0}, r"krylov_max_it = 0, expected an integer >= 1"),
+    ({"krylov_rtol": float("nan")}, r"krylov_rtol = nan, expected a number in \(0, 1\)"),
+    ({"krylov_rtol": 1.0}, r"krylov_rtol = 1.0, expected a number in \(0, 1\)"),
+])
+def test_bad_krylov_reuse_settings(box_scene, box_mesh, kwargs, needle):
+    """The kept-factorization CG's settings are checked before anything is assembled."""
+    with pytest.raises(SceneError, match=needle):
+        ForwardProblem(box_scene, box_mesh, reuse="krylov", **kwargs)
+
+
+def test_no_refactor_budget_is_accepted(box_scene, box_mesh):
+    """None is the documented 'no limit' of the budget (and numpy integers are integers)."""
+    fp = ForwardProblem(box_scene, box_mesh, reuse="krylov", krylov_refactor_budget=None,
+                        krylov_max_it=np.int64(20))
+    fp.destroy()
+
+
 # --- options ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("argv, needles", [

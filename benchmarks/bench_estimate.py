@@ -14,6 +14,9 @@ run one at a time):
 * ``d``: modes on three cases (true 50, 250, 450): joint vs alternating
   (``EstimateOptions(mode="alternating")``), and two_trial on vs off (joint): iterations and
   errors. The joint, one-trial rows are taken from part ``a`` when it was run at the same h.
+* ``f``: valley steps (``EstimateOptions.valley_steps``): Table 1 at mesh sizes 0.8 and
+  0.6, joint and alternating, Dirichlet and zero initial forces, each with the valley step
+  off (0) and on (the default): iterations, largest error, runs flagged, steps taken.
 * ``e``: time to solution of one case (true 150 from 200) at ``--h-large`` (≈ 50k dofs) with
   ``reuse="refactor"`` and ``reuse="krylov"``, as a multiple of one factorization there
   (measured first: symbolic + numeric, and a numeric refactorization). Goal: ≤ 20.
@@ -150,6 +153,28 @@ def part_d(h: float, cases: tuple, prev_a: dict[str, Any] | None) -> dict[str, A
             mode: run_table(h, cases, label=f"d/{kind}/{mode}",
                             options=EstimateOptions(mode=mode), **kw)
             for mode in ("joint", "alternating")}
+    return out
+
+
+F_MESH_SIZES = (0.8, 0.6)
+
+
+def part_f(hs: tuple, cases: tuple) -> dict[str, Any]:
+    """Each (mode, start) with valley_steps 0 and the default, at each mesh size."""
+    default = EstimateOptions().valley_steps
+    out: dict[str, Any] = {"valley_steps": default, "runs": []}
+    for h in hs:
+        for mode in ("joint", "alternating"):
+            for start in ("dirichlet", "zero"):
+                for steps in (0, default):
+                    opts = EstimateOptions(mode=mode, initial_forces=start, valley_steps=steps)
+                    r = run_table(h, cases, label=f"f/{h:g}/{mode}/{start}/{steps}",
+                                  options=opts)
+                    ok = [row for row in r["rows"] if "failed" not in row]
+                    r["summary"]["flagged"] = sum(1 for row in ok if row["warnings"])
+                    r["summary"]["valley_steps"] = sum(row["valley_steps"] for row in ok)
+                    out["runs"].append({**r, "h": h, "mode": mode, "initial_forces": start,
+                                        "valley_steps": steps})
     return out
 
 
@@ -324,6 +349,24 @@ def markdown(res: dict[str, Any]) -> str:
                   "iterations, stopping tests); \"in-run factorization\" is the mean "
                   "factorization time inside the refactor run (same load as the run itself); "
                   "the last column adds target synthesis and assembly.", ""]
+    if "f" in P:
+        f = P["f"]
+        hdr = ["h", "mode", "initial forces", "valley steps off: its", "largest error",
+               "flagged", "on: its", "largest error", "flagged", "steps taken", "seconds off / on"]
+        body = []
+        runs = f["runs"]
+        for off, on in zip(runs[0::2], runs[1::2]):
+            so, sn = off["summary"], on["summary"]
+            body.append([f"{off['h']:g} ({off['rows'][0].get('dofs', '?')} dofs)", off["mode"],
+                         off["initial_forces"], so["total_iterations"],
+                         f"{100 * so['max_abs_rel_error']:.3f} %", so["flagged"],
+                         sn["total_iterations"], f"{100 * sn['max_abs_rel_error']:.3f} %",
+                         sn["flagged"], sn["valley_steps"],
+                         f"{so['total_seconds']:.0f} / {sn['total_seconds']:.0f}"])
+        n_cases = len(runs[0]["rows"]) if runs else 0
+        lines += [f"**(f) valley steps** ({n_cases} Table 1 cases per row, same-mesh targets, "
+                  f"nodal forces; \"flagged\": runs with a trust warning; valley_steps "
+                  f"{f['valley_steps']} against 0):", "", markdown_table(hdr, body), ""]
     return "\n".join(lines)
 
 
@@ -334,7 +377,7 @@ def plot(res: dict[str, Any], path: Path) -> None:
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     P = res["parts"]
-    fig, ax = plt.subplots(1, 4, figsize=(19, 4.4), dpi=100)
+    fig, ax = plt.subplots(1, 5, figsize=(23, 4.4), dpi=100)
     ax[0].plot(PAPER_TABLE1["true_E"], PAPER_TABLE1["rel_error_pct"], "k.--", label="paper")
     for key, label, mk in (("a", "(a) same mesh", "o-"), ("b", "(b) finer targets", "s-"),
                            ("c", "(c) noise 1 %", "^-")):
@@ -390,6 +433,19 @@ def plot(res: dict[str, Any], path: Path) -> None:
         ax[3].set_ylabel("estimate time / one factorization")
         ax[3].set_title(f"(e) time to solution, {P['e']['dofs']} dofs", fontsize=9)
         ax[3].legend(fontsize=7)
+    if "f" in P:
+        runs = P["f"]["runs"]
+        labels = [f"{r['h']:g} {r['mode'][:5]} {r['initial_forces'][:4]}" for r in runs[0::2]]
+        xs = np.arange(len(labels))
+        for k, (sel, name) in enumerate(((runs[0::2], "valley steps off"),
+                                         (runs[1::2], "on (default)"))):
+            ax[4].bar(xs + (k - 0.5) * 0.4,
+                      [100 * r["summary"]["max_abs_rel_error"] for r in sel], 0.4, label=name)
+        ax[4].axhline(0.1, color="k", ls="--", lw=0.8, label="0.1 %")
+        ax[4].set_xticks(xs, labels, rotation=30, fontsize=7)
+        ax[4].set_ylabel("largest |error| over the cases [%]")
+        ax[4].set_title("(f) valley steps", fontsize=9)
+        ax[4].legend(fontsize=7)
     fig.suptitle(f"Two-sphere estimation — {res['env']}", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
@@ -398,7 +454,7 @@ def plot(res: dict[str, Any], path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    p.add_argument("--parts", nargs="+", default=list("abcde"), choices=list("abcde"))
+    p.add_argument("--parts", nargs="+", default=list("abcdef"), choices=list("abcdef"))
     p.add_argument("--h", type=float, default=None, help="mesh size of parts a–d (default 0.45;"
                    " 0.8 with --quick)")
     p.add_argument("--h-large", type=float, default=None,
@@ -448,6 +504,8 @@ def main(argv: list[str] | None = None) -> int:
             r = part_c(h, cases)
         elif part == "d":
             r = part_d(h, d_cases, res["parts"].get("a"))
+        elif part == "f":
+            r = part_f(F_MESH_SIZES[:1] if args.quick else F_MESH_SIZES, cases)
         else:
             r = part_e(h_large)
         r["part_wall_s"] = tmax(time.perf_counter() - t0)

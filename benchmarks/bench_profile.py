@@ -19,6 +19,8 @@ variants are compared side by side. The time is split
 
 Writes ``<out>/profile_<env>.json``, ``.md`` and ``.png``. Under ``mpirun -n 2`` the env tag
 ends in ``-np2``; with both files present the markdown adds the 2-rank speedup per part.
+With ``OPENBLAS_NUM_THREADS`` above 1 (one rank using both cores through threaded BLAS: the
+fair serial baseline of a 2-rank run) it ends in ``-blas<n>``.
 
 Run::
 
@@ -33,6 +35,7 @@ import femreg_fenicsx  # noqa: F401  (first: the PyPI wheel must be initialised 
 import argparse
 import cProfile
 import json
+import os
 import pstats
 import sys
 import time
@@ -193,6 +196,9 @@ def main() -> None:
     env = default_env()
     if args.solver == "mumps-cholesky":
         env += "-cholesky"
+    blas = os.environ.get("OPENBLAS_NUM_THREADS", "")
+    if blas not in ("", "1"):  # threaded BLAS (the fair 1-rank baseline on 2 cores)
+        env += f"-blas{blas}"
     stem = args.out / f"profile_{env}"
     if args.report_only:
         rerender(stem, markdown, plot)
@@ -202,6 +208,7 @@ def main() -> None:
     md = mesh.two_spheres(comm, mesh_size=h)
     runs = [run_case(md, h, args.true_E, args.initial_E, b, args.solver) for b in budgets]
     res = {"env": env, "machine": machine_info(), "mesh_size": h, "solver": args.solver,
+           "openblas_threads": blas or None,
            "true_E": args.true_E,
            "initial_E": args.initial_E, "runs": runs}
     # the 1-rank file beside a several-rank run: speedup per part of the last variant

@@ -41,6 +41,17 @@ stop a slow valley early (−0.24 % instead of < 0.1 % on a coarse Table 1 case)
 Either way a run also stops when no descent direction is found or after
 ``max_iterations``.
 
+Valleys (nodal forces, both modes): these rules judge ln E with the forces, or the force
+nodes, held, and where E and the forces trade off along a flat valley they call a point
+converged that E would still leave with the forces following. So a converged run is
+checked with the profiled Gauss–Newton model (:meth:`ReducedFunctional.profiled_nodal`,
+computed for the uncertainty anyway): if its ln E step is still significant
+(:func:`_in_valley`), ln E takes it with the force nodes held, the forces are fitted anew
+(``VALLEY_FIT_ITERATIONS`` L-BFGS-B iterations of an F block), and the point is kept if Φ
+fell, the run going on from there; at most ``valley_steps`` times, each a ``"valley"``
+record in the history. Measured on Table 1 at mesh size 0.8: two cases that stopped at
+−0.18 % and −0.23 % (flagged) end within 0.01 %, 187 → 223 iterations in all.
+
 Every accepted iterate is recorded and written as it goes (``history.jsonl`` and an atomic
 ``state.npz`` checkpoint), so a killed run keeps all finished iterations; every evaluation
 L-BFGS-B received and every stopping decision goes to ``evaluations.log`` (:class:`_EvalLog`),
@@ -139,6 +150,14 @@ class EstimateOptions:
     #: ``"scaled"`` (ln E, forces as force-node displacements over their RMS: both modes)
     #: or ``"raw"`` (E and nodal forces as they are: the paper's alternation)
     variables: str = "scaled"
+    #: the alternation with nodal forces, holding displacements: at most this many times,
+    #: when the run has converged but the profiled Gauss–Newton model
+    #: (:meth:`ReducedFunctional.profiled_nodal`) says ln E would still move with the forces
+    #: following (a valley, see :func:`valley_warnings`), step ln E by it, fit the forces
+    #: anew and optimize on from there, kept only if Φ fell (0: report the valley only).
+    #: Measured on Table 1 at mesh size 0.6 from zero initial forces: worst error −0.176 %
+    #: → −0.055 %, 19 → 28 iterations on the case that took it
+    valley_steps: int = 3
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -208,6 +227,9 @@ class EstimateOptions:
                                  for k, b in self.parameter_bounds.items()}
         if self.noise_label is not None and not isinstance(self.noise_label, str):
             raise SceneError(f"noise_label = {self.noise_label!r}, expected a string or None")
+        if not is_integer(self.valley_steps) or self.valley_steps < 0:
+            raise SceneError(f"valley_steps = {self.valley_steps!r}, expected an integer >= 0")
+        self.valley_steps = int(self.valley_steps)
         if not isinstance(self.two_trial, bool | np.bool_):
             raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
         self.two_trial = bool(self.two_trial)
@@ -621,7 +643,9 @@ def _fingerprint(rf: ReducedFunctional, opts: EstimateOptions) -> dict[str, Any]
                              *moments(t.vertices)]
         else:  # a distance map
             targets[name] = [list(np.shape(t.values)), *moments(np.reshape(t.values, (-1, 3)))]
-    options = {k: v for k, v in dataclasses.asdict(opts).items() if k != "max_iterations"}
+    # (valley_steps too: a run continued with another count replays up to where it differs)
+    options = {k: v for k, v in dataclasses.asdict(opts).items()
+               if k not in ("max_iterations", "valley_steps")}
     if rf.n_theta:  # which parameters are controls belongs to the problem
         options["parameter_controls"] = rf.theta_names
     else:
@@ -814,9 +838,14 @@ class _RememberingDtN:
         return f
 
     def displacement_of(self, f: np.ndarray) -> np.ndarray:
+        """The w of f (remembered, or solved: the forward problem moved back to the map's E
+        first if it is elsewhere, a refactorization — the joint mode after a valley step)."""
         for fk, wk in reversed(self._pairs):
             if np.array_equal(fk, f):
                 return wk.copy()
+        fp = self.dtn.fp
+        if not np.array_equal(fp.E, self.dtn.E0):
+            fp.set_E(self.dtn.E0)
         return self.dtn.displacement_of(f)
 
     def destroy(self) -> None:
@@ -1083,6 +1112,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                                      on_iteration, elog)
         trials.append({"trial": trial + 1, "E": _E_dict(rf, x), "iterations":
                        counter["it"] - it_trial0, "reason": reason,
+                       "valley_steps": sum(1 for r in rec.records if r["trial"] == trial + 1
+                                           and r["block"] == "valley"),
                        "seconds": time.perf_counter() - t_trial})
     ev = rf.evaluate(x)
     E_all, _ = rf.split(x)
@@ -1133,6 +1164,9 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                  "adjoint_solves": rf.n_adjoint},
         trials=trials)
 
+
+#: L-BFGS-B iterations of the force fit after a valley step (:func:`_valley_point`)
+VALLEY_FIT_ITERATIONS = 20
 
 #: a relative standard deviation of E above this calls E practically unidentifiable
 UNIDENTIFIABLE_STD = 0.5
@@ -1186,6 +1220,54 @@ def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float
     return out
 
 
+def _in_valley(step: np.ndarray, std: np.ndarray, tol: float) -> np.ndarray:
+    """Which profiled ln E steps are still significant: above 100 ``tol`` (0.1 % of E by
+    default: negligible whatever the std, which on exact targets is tiny and would count any
+    leftover) and a tenth of their standard deviation."""
+    return np.abs(step) > np.maximum(100.0 * tol, 0.1 * np.asarray(std))
+
+
+def _valley_point(rf: ReducedFunctional, x: np.ndarray, prof: ProfiledLnE | None,
+                  opts: EstimateOptions, E_min: float, dtns: _DtNAtCurrent | None = None
+                  ) -> np.ndarray:
+    """x with ln E moved by its profiled Gauss–Newton step (capped at |δ ln E| ≤ 0.5) and
+    the force-node displacements w held, for the forces to be fitted anew: f + D(E') w −
+    D(E) w, D the Dirichlet-to-Neumann map (the alternation's maps at the current E,
+    ``dtns``, as its held-displacement E block makes them; else two maps made and dropped
+    here); x itself when no step is significant (:func:`_in_valley`). The step's own force-node
+    response δw (the ridge pattern −Σ_k y_k δp_k of the profiled model; tried) is not taken: with nodal forces it is a large tangential pattern, and the
+    closest-point residual's curvature makes Φ rise along it (measured on Table 1's case
+    400 from zero forces: Φ 2.6e-5 → 7.9e-4 at the full step, 5.7e-5 at a quarter).
+    Collective."""
+    if prof is None:
+        return x.copy()
+    if prof.nodal:
+        sigma = prof.sigma
+    else:  # a force basis: the noise level the result's standard deviations will use
+        ev = rf.evaluate(x)
+        if opts.noise is None and ev.n_vertices <= prof.n_parameters:
+            return x.copy()  # no noise estimate, no standard deviation to judge the step by
+        sigma = prof.noise_level(ev.phi, ev.n_vertices, opts.noise)
+    if sigma is None or not np.any(_in_valley(prof.step, prof.std(sigma), opts.lnE_step_tol)):
+        return x.copy()
+    alpha = min(1.0, 0.5 / float(np.max(np.abs(prof.step))))
+    xn = x.copy()
+    xn[rf.E_slice] = np.maximum(x[rf.E_slice] * np.exp(alpha * prof.step), E_min)
+    if dtns is not None:
+        return _HeldDisplacements(rf, dtns, x).controls(xn)
+    w = rf.fp.restrict_to_forces(rf.evaluate(x).u)
+    f = x[rf.F_slice].copy()
+    for sign, xk in ((-1.0, x), (1.0, xn)):
+        rf.fp.set_E(rf.split(xk)[0])
+        dmap = rf.fp.dirichlet_to_neumann()
+        try:
+            f += sign * dmap.apply(w)
+        finally:
+            dmap.destroy()
+    xn[rf.F_slice] = f
+    return xn
+
+
 def valley_warnings(rf: ReducedFunctional, prof: ProfiledLnE, lnE_std: dict[str, float],
                     tol: float) -> list[str]:
     """An E whose profiled Gauss–Newton step (the forces following: a force basis's joint
@@ -1196,9 +1278,7 @@ def valley_warnings(rf: ReducedFunctional, prof: ProfiledLnE, lnE_std: dict[str,
     out = []
     for name, step in zip(rf.E_names, prof.step):
         std = lnE_std[name]
-        # a step below 100× the stopping tolerance (0.1 % of E by default) is negligible
-        # whatever the std: on exact targets the std is tiny and any leftover would count
-        if abs(step) > max(100.0 * tol, 0.1 * std):
+        if _in_valley(np.array([step]), np.array([std]), tol)[0]:
             what, fix = (("the nodal forces", "a smooth force basis, force_basis="
                           "'laplace-beltrami' or 'polynomial', determines E better")
                          if prof.nodal else
@@ -1600,22 +1680,67 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
                 if stalls >= len(blocks):
                     return x, "no descent direction"
 
+    def final_model(xk: np.ndarray) -> ProfiledLnE | None:
+        """The profiled Gauss–Newton model at the end: the uncertainty of ln E and θ (nodal
+        forces: under the force prior of ReducedFunctional.profiled_nodal)."""
+        if not (rf.n_E or rf.n_theta):
+            return None
+        if profile is not None:
+            return profile(xk)
+        if not rf.n_F:
+            return None
+        t_prof = time.perf_counter()
+        prof = rf.profiled_nodal(xk, opts.noise if opts.noise is not None
+                                 else max(rf.rms(xk), 1e-9 * _scene_length(rf)))
+        counter["uncertainty_s"] = (counter.get("uncertainty_s", 0.0)
+                                    + time.perf_counter() - t_prof)
+        log.info("uncertainty (nodal forces profiled out): %d CGLS iterations, %.1f s%s",
+                 prof.iterations, time.perf_counter() - t_prof,
+                 "" if prof.converged else " (not converged: lower bounds)")
+        return prof
+
     try:
         x, reason = _loop()
-        # the profiled Gauss–Newton model at the end: the uncertainty of ln E and θ (nodal
-        # forces: under the force prior of ReducedFunctional.profiled_nodal)
         prof = None
-        if rf.n_E or rf.n_theta:
-            if profile is not None:
-                prof = profile(x)
-            elif rf.n_F:
-                t_prof = time.perf_counter()
-                prof = rf.profiled_nodal(x, opts.noise if opts.noise is not None
-                                         else max(rf.rms(x), 1e-9 * _scene_length(rf)))
-                counter["uncertainty_s"] = time.perf_counter() - t_prof
-                log.info("uncertainty (nodal forces profiled out): %d CGLS iterations, %.1f s%s",
-                         prof.iterations, counter["uncertainty_s"],
-                         "" if prof.converged else " (not converged: lower bounds)")
+        # nodal forces: the stopping rule judged E with the forces (joint) or the force nodes
+        # (alternation) held; if the profiled model says E would still move with the forces
+        # following (a valley where they trade off), step ln E with the force nodes held,
+        # fit the forces anew and go on from there
+        valley_ok = dtns is not None and bool(rf.n_F and rf.n_E and not rf.n_theta)
+        rounds = 0
+        # (room for the step and one iteration of the fit below the cap)
+        while (valley_ok and reason == "converged" and rounds < opts.valley_steps
+               and counter["it"] + 1 < opts.max_iterations):
+            made: dict[str, ProfiledLnE | None] = {}
+
+            def step_point(xk: np.ndarray = x, made: dict = made) -> np.ndarray:
+                made["prof"] = final_model(xk)
+                return _valley_point(rf, xk, made["prof"], opts, E_min,
+                                     dtns if held_mode else None)
+            x_new = elog.recorded("valley", "x", step_point)
+            prof = made.get("prof")
+            if np.array_equal(x_new, x):
+                break
+            rounds += 1
+            phi0 = elog.replay("value", lambda x=x: rf(x))
+            record(x_new, "valley")
+            # the forces fitted anew at the stepped E (a nearly linear least-squares problem
+            # in the force-node displacements); the cap may end the run inside the fit
+            x_fit, _, msg = run_block("F", x_new, VALLEY_FIT_ITERATIONS)
+            if msg == "max_iterations":
+                x, reason = x_fit, msg
+                break
+            phi1 = elog.replay("value", lambda x=x_fit: rf(x))
+            log.info("valley step %d: E %s -> %s, phi %.6e -> %.6e", rounds, _E_dict(rf, x),
+                     _E_dict(rf, x_fit), phi0, phi1)
+            if not phi1 < phi0:  # no better: back to where the run had converged
+                record(x, "valley")
+                break
+            prof = None
+            x = x_fit
+            x, reason = _loop()
+        if prof is None:
+            prof = final_model(x)
         return x, reason, prof
     finally:
         if dtns is not None:

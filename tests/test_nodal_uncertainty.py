@@ -122,13 +122,21 @@ def test_nodal_jacobian_direct_path_is_the_two_solve_one(scene_kind, box_mesh, s
 
 
 def test_nodal_valley_on_the_box_is_reported(box_mesh):
-    """From E 10 (true 30) with nodal forces the optimizer stops 'converged' well short of
-    the truth (measured 25.39, −15 %): the forces trade off with E. The result now says
-    so — a valley warning whose profiled step points toward the truth, a standard deviation
-    of ln E, not trusted."""
+    """From E 10 (true 30) with nodal forces and no valley steps the optimizer stops
+    'converged' well short of the truth (measured 25.39, −15 %): the forces trade off with
+    E. The result says so — a valley warning whose profiled step points toward the truth,
+    a standard deviation of ln E, not trusted. The default valley steps follow that step
+    (measured on 0.5.2: 26.89 after three; 0.11: 27.02): closer, and still not trusted (the
+    box does not determine E with nodal forces)."""
     rf = _box_rf(box_mesh, 10.0)
-    res = estimate(rf, EstimateOptions())
+    res = estimate(rf, EstimateOptions(valley_steps=0))
     rf.fp.destroy()
+    rf = _box_rf(box_mesh, 10.0)
+    stepped = estimate(rf, EstimateOptions())
+    rf.fp.destroy()
+    assert 0 < math.log(TRUE_TOP / stepped.E["top"]) < math.log(TRUE_TOP / res.E["top"])
+    assert not stepped.trusted, stepped.warnings
+    assert any(r["block"] == "valley" for r in stepped.history)
     assert res.reason == "converged"
     gap = math.log(TRUE_TOP / res.E["top"])
     assert gap > 0.05, res.E  # the valley this test is about

@@ -31,10 +31,14 @@ def md(sphere_mesh):
     return sphere_mesh(H)
 
 
-def _rf(md) -> ReducedFunctional:
-    """Table 1's case true E = 100 from 200 (inward 0.75), as table1_case builds it."""
-    scene = meshmod.two_spheres_scene(E_inner=200.0, mesh_size=H)
-    targets = synthetic_targets(scene, md, E_true={"inner": 100.0}, inward=0.75)
+#: (true E, initial E) of the runs: Table 1's case 100 from 200 unless a test says otherwise
+CASE = (100.0, 200.0)
+
+
+def _rf(md, case=CASE) -> ReducedFunctional:
+    """A Table 1 case (inward 0.75), as table1_case builds it."""
+    scene = meshmod.two_spheres_scene(E_inner=case[1], mesh_size=H)
+    targets = synthetic_targets(scene, md, E_true={"inner": case[0]}, inward=0.75)
     return ReducedFunctional(ForwardProblem(scene, md), targets)
 
 
@@ -58,8 +62,8 @@ def _strip(records):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in records]
 
 
-def _run(md, opts, **kw):
-    rf = _rf(md)
+def _run(md, opts, case=CASE, **kw):
+    rf = _rf(md, case)
     try:
         return estimate(rf, opts, **kw), rf.n_forward
     finally:
@@ -76,10 +80,11 @@ def _checkpoint_x(d) -> np.ndarray:
     return comm.bcast(x, root=0)
 
 
-def _pure_replay(md, opts, d, k, x_ckpt, before):
+def _pure_replay(md, opts, d, k, x_ckpt, before, case=CASE):
     """Resumed with max_iterations = k from a checkpoint at k: the replay alone must land
     on the checkpoint (E bitwise; forces through a fresh DtN solve, to 1e-12)."""
-    at, _ = _run(md, dataclasses.replace(opts, max_iterations=k), outdir=d, resume=True)
+    at, _ = _run(md, dataclasses.replace(opts, max_iterations=k), case, outdir=d,
+                 resume=True)
     assert at.iterations == k and at.reason == "max_iterations"
     n_e = len(at.E) - 1
     assert np.array_equal(at.x[:n_e], x_ckpt[:n_e]), (k, at.x[:n_e], x_ckpt[:n_e])
@@ -87,7 +92,7 @@ def _pure_replay(md, opts, d, k, x_ckpt, before):
     assert _history(d / "history.jsonl") == before
 
 
-def _check_kills(md, shared_tmp, opts, kills, *, cut_by="exception"):
+def _check_kills(md, shared_tmp, opts, kills, *, cut_by="exception", case=CASE):
     """Kill at each k, check the pure replay (resumed to k: the killed run's checkpoint,
     without diverging), then resume to the end and compare with the uninterrupted run: to
     1e-10 and the same iteration count where the uninterrupted run is reproducible (two
@@ -96,8 +101,8 @@ def _check_kills(md, shared_tmp, opts, kills, *, cut_by="exception"):
     the forward solves differ in the last bits from run to run and the rigid coefficients'
     Gauss–Newton curvatures (closest-triangle ties at target vertices) by ~1e-3, so the
     uninterrupted path itself is only defined to that spread."""
-    full, _ = _run(md, opts, outdir=shared_tmp / "full")
-    again, _ = _run(md, opts, outdir=shared_tmp / "again")
+    full, _ = _run(md, opts, case, outdir=shared_tmp / "full")
+    again, _ = _run(md, opts, case, outdir=shared_tmp / "again")
     spread = max(abs(again.E[n] / e - 1) for n, e in full.E.items())
     exact = spread == 0 and again.iterations == full.iterations
     tol = 1e-10 if exact else max(100 * spread, 2e-4)
@@ -107,9 +112,9 @@ def _check_kills(md, shared_tmp, opts, kills, *, cut_by="exception"):
         d = shared_tmp / f"killed{k}"
         if cut_by == "exception":
             with pytest.raises(_Killed):
-                _run(md, opts, outdir=d, on_iteration=_kill_after(k))
+                _run(md, opts, case, outdir=d, on_iteration=_kill_after(k))
         else:  # the iteration cap
-            cut, _ = _run(md, dataclasses.replace(opts, max_iterations=k), outdir=d)
+            cut, _ = _run(md, dataclasses.replace(opts, max_iterations=k), case, outdir=d)
             assert cut.iterations == k and cut.reason == "max_iterations"
         before = _history(d / "history.jsonl")
         assert before[-1]["iteration"] == k
@@ -117,8 +122,8 @@ def _check_kills(md, shared_tmp, opts, kills, *, cut_by="exception"):
         # pure replay: resumed to the checkpoint's own iteration (not inside the first of
         # two trials: a run stopped there by the cap goes on to start the second)
         if not (opts.two_trial and k <= full.trials[0]["iterations"]):
-            _pure_replay(md, opts, d, k, x_ckpt, before)
-        res, _ = _run(md, opts, outdir=d, resume=True)
+            _pure_replay(md, opts, d, k, x_ckpt, before, case)
+        res, _ = _run(md, opts, case, outdir=d, resume=True)
         assert res.reason == full.reason
         if exact:
             assert res.iterations == full.iterations, (k, res.iterations, full.iterations)
@@ -165,6 +170,20 @@ def test_exact_resume_alternating(md, shared_tmp):
     """The alternation (blocks of 2) killed inside and at the end of a block."""
     opts = EstimateOptions(mode="alternating", max_iterations=80)
     _check_kills(md, shared_tmp, opts, (3, 8))
+
+
+@pytest.mark.serial
+def test_exact_resume_through_a_valley_step(md, shared_tmp):
+    """Case 150 from 200 (joint, defaults) takes a valley step (measured at iteration 10 of
+    32 on 0.5.2: the step, then the forces fitted anew): killed in the iterations before it
+    and inside that fit, it resumes to the uninterrupted run's E. (A cap at the converged
+    iteration or one after it leaves no room for the step: that run ends 'converged'
+    there, valley flagged, so those kills have no pure replay to the cap.)"""
+    opts = EstimateOptions()
+    full, _ = _run(md, opts, (150.0, 200.0))
+    at = [r["iteration"] for r in full.history if r["block"] == "valley"]
+    assert at, "no valley step: the case this test is about"
+    _check_kills(md, shared_tmp, opts, (at[0] - 3, at[0] + 1, at[0] + 4), case=(150.0, 200.0))
 
 
 @pytest.mark.serial

@@ -225,7 +225,7 @@ def table1_case(meshdata: MeshData, *, true_E: float, initial_E: float, mesh_siz
            "factorize_s": fp.stats.factorize_s, "dofs": fp.dofs,
            "discretization": fp.disc.kind, "geometry_order": int(geometry_order),
            "lnE_std": (res.lnE_std or {}).get("inner"), "warnings": res.warnings,
-           "valley_steps": sum(1 for r in res.history if r.get("block") == "valley")}
+           "valley_steps": sum(t["valley_steps"] for t in res.trials)}
     return rec, res, rf
 
 

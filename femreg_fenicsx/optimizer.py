@@ -49,8 +49,9 @@ computed for the uncertainty anyway): if its ln E step is still significant
 (:func:`_in_valley`), ln E takes it with the force nodes held, the forces are fitted anew
 (``VALLEY_FIT_ITERATIONS`` L-BFGS-B iterations of an F block), and the point is kept if Φ
 fell, the run going on from there; at most ``valley_steps`` times, each a ``"valley"``
-record in the history. Measured on Table 1 at mesh size 0.8: two cases that stopped at
-−0.18 % and −0.23 % (flagged) end within 0.01 %, 187 → 223 iterations in all.
+record in the history (and a ``"valley undone"`` record where Φ did not fall). Measured on
+Table 1 at mesh size 0.8: two cases that stopped at −0.18 % and −0.23 % (flagged) end
+within 0.014 %, 187 → 223 iterations in all.
 
 Every accepted iterate is recorded and written as it goes (``history.jsonl`` and an atomic
 ``state.npz`` checkpoint), so a killed run keeps all finished iterations; every evaluation
@@ -1112,6 +1113,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                                      on_iteration, elog)
         trials.append({"trial": trial + 1, "E": _E_dict(rf, x), "iterations":
                        counter["it"] - it_trial0, "reason": reason,
+                       # the steps tried (each a "valley" record; one Φ did not reward
+                       # is followed by a "valley undone" record)
                        "valley_steps": sum(1 for r in rec.records if r["trial"] == trial + 1
                                            and r["block"] == "valley"),
                        "seconds": time.perf_counter() - t_trial})
@@ -1121,11 +1124,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     lnE_std = parameter_std = correlations = E_ratio_std = sigma = None
     no_sigma = []
     if prof is not None:
-        if prof.nodal:
-            sigma = prof.sigma
-        elif opts.noise is not None or ev.n_vertices > prof.n_parameters:
-            sigma = prof.noise_level(ev.phi, ev.n_vertices, opts.noise)
-        else:
+        sigma = _result_sigma(prof, ev, opts)
+        if sigma is None:
             no_sigma.append(f"no standard deviations: {prof.n_parameters} fitted parameters "
                             f"against {ev.n_vertices} residuals leave no noise estimate (give "
                             "the targets' noise level, EstimateOptions(noise=...))")
@@ -1227,6 +1227,17 @@ def _in_valley(step: np.ndarray, std: np.ndarray, tol: float) -> np.ndarray:
     return np.abs(step) > np.maximum(100.0 * tol, 0.1 * np.asarray(std))
 
 
+def _result_sigma(prof: ProfiledLnE, ev: Any, opts: EstimateOptions) -> float | None:
+    """The residual standard deviation a result's standard deviations use at the evaluation
+    ``ev``: the nodal model's own, the given noise level, or the residuals' estimate; None
+    where the residuals are too few for one (a force basis without ``opts.noise``)."""
+    if prof.nodal:
+        return prof.sigma
+    if opts.noise is not None or ev.n_vertices > prof.n_parameters:
+        return prof.noise_level(ev.phi, ev.n_vertices, opts.noise)
+    return None
+
+
 def _valley_point(rf: ReducedFunctional, x: np.ndarray, prof: ProfiledLnE | None,
                   opts: EstimateOptions, E_min: float, dtns: _DtNAtCurrent | None = None
                   ) -> np.ndarray:
@@ -1234,38 +1245,28 @@ def _valley_point(rf: ReducedFunctional, x: np.ndarray, prof: ProfiledLnE | None
     the force-node displacements w held, for the forces to be fitted anew: f + D(E') w −
     D(E) w, D the Dirichlet-to-Neumann map (the alternation's maps at the current E,
     ``dtns``, as its held-displacement E block makes them; else two maps made and dropped
-    here); x itself when no step is significant (:func:`_in_valley`). The step's own force-node
-    response δw (the ridge pattern −Σ_k y_k δp_k of the profiled model; tried) is not taken: with nodal forces it is a large tangential pattern, and the
-    closest-point residual's curvature makes Φ rise along it (measured on Table 1's case
-    400 from zero forces: Φ 2.6e-5 → 7.9e-4 at the full step, 5.7e-5 at a quarter).
+    here, the joint mode's own map being a fixed parametrization); x itself when no step is
+    significant (:func:`_in_valley`; no standard deviation to judge it by: x too). The
+    step's own force-node response δw (the ridge pattern −Σ_k y_k δp_k of the profiled
+    model; tried) is not taken: with nodal forces it is a large tangential pattern, and
+    the closest-point residual's curvature makes Φ rise along it (measured on Table 1's
+    case 400 from zero forces: Φ 2.6e-5 → 7.9e-4 at the full step, 5.7e-5 at a quarter).
     Collective."""
-    if prof is None:
-        return x.copy()
-    if prof.nodal:
-        sigma = prof.sigma
-    else:  # a force basis: the noise level the result's standard deviations will use
-        ev = rf.evaluate(x)
-        if opts.noise is None and ev.n_vertices <= prof.n_parameters:
-            return x.copy()  # no noise estimate, no standard deviation to judge the step by
-        sigma = prof.noise_level(ev.phi, ev.n_vertices, opts.noise)
+    sigma = None if prof is None else _result_sigma(prof, rf.evaluate(x), opts)
     if sigma is None or not np.any(_in_valley(prof.step, prof.std(sigma), opts.lnE_step_tol)):
         return x.copy()
     alpha = min(1.0, 0.5 / float(np.max(np.abs(prof.step))))
     xn = x.copy()
     xn[rf.E_slice] = np.maximum(x[rf.E_slice] * np.exp(alpha * prof.step), E_min)
-    if dtns is not None:
+    own = None
+    if dtns is None:  # maps of this step only, starting at x's E
+        rf.fp.set_E(rf.split(x)[0])
+        dtns = own = _DtNAtCurrent(rf, _RememberingDtN(rf.fp.dirichlet_to_neumann()))
+    try:
         return _HeldDisplacements(rf, dtns, x).controls(xn)
-    w = rf.fp.restrict_to_forces(rf.evaluate(x).u)
-    f = x[rf.F_slice].copy()
-    for sign, xk in ((-1.0, x), (1.0, xn)):
-        rf.fp.set_E(rf.split(xk)[0])
-        dmap = rf.fp.dirichlet_to_neumann()
-        try:
-            f += sign * dmap.apply(w)
-        finally:
-            dmap.destroy()
-    xn[rf.F_slice] = f
-    return xn
+    finally:
+        if own is not None:
+            own.destroy()
 
 
 def valley_warnings(rf: ReducedFunctional, prof: ProfiledLnE, lnE_std: dict[str, float],
@@ -1734,7 +1735,7 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
             log.info("valley step %d: E %s -> %s, phi %.6e -> %.6e", rounds, _E_dict(rf, x),
                      _E_dict(rf, x_fit), phi0, phi1)
             if not phi1 < phi0:  # no better: back to where the run had converged
-                record(x, "valley")
+                record(x, "valley undone")
                 break
             prof = None
             x = x_fit

@@ -126,7 +126,7 @@ def test_nodal_valley_on_the_box_is_reported(box_mesh):
     'converged' well short of the truth (measured 25.39, −15 %): the forces trade off with
     E. The result says so — a valley warning whose profiled step points toward the truth,
     a standard deviation of ln E, not trusted. The default valley steps follow that step
-    (measured on 0.5.2: 26.89 after three; 0.11: 27.02): closer, and still not trusted (the
+    (measured on 0.5.2: 26.89 after two steps, a third undone; 0.11: 27.02): closer, and still not trusted (the
     box does not determine E with nodal forces)."""
     rf = _box_rf(box_mesh, 10.0)
     res = estimate(rf, EstimateOptions(valley_steps=0))

@@ -863,20 +863,42 @@ def residuals(P: np.ndarray, target: Target) -> tuple[np.ndarray, np.ndarray]:
     return d, d
 
 
+#: below this fraction of the target's bounding-box diagonal a distance vector has no
+#: direction to trust (:func:`residual_jacobian` then takes the closest triangle's normal)
+ZERO_DISTANCE = 1e-9
+
+
 def residual_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
-    """∂d/∂P (n, 3, 3) for Gauss–Newton estimates: n nᵀ with the normal of the closest
-    target triangle (exact mode), the exact I − (R/ρ)(I − n nᵀ) of an
-    :class:`AnalyticSphere`, or the interpolant's Jacobian (map mode)."""
+    """∂d/∂P (n, 3, 3) for Gauss–Newton estimates: m mᵀ, m = d/|d| the direction of the
+    distance vector, for triangles (exact mode; the gradient of the distance, so Jᵀd = d,
+    the exact gradient); the exact I − (R/ρ)(I − n nᵀ) of an :class:`AnalyticSphere`; or
+    the interpolant's Jacobian (map mode).
+
+    m equals the closest triangle's normal where the closest point lies inside it, and it
+    does not depend on which triangle is reported where the closest point lies on an edge
+    or a vertex that several share: there the triangles tie, the last bits of P decide
+    which one the search returns, and their normals differ (measured: one vertex's switch
+    between two normals 4.5° apart moved a profiled ln E step by 3 % and a run's E by
+    4.4e-5 between 1 and 2 ranks). At a distance below :data:`ZERO_DISTANCE` of the
+    target's size (a vertex on its target) d has no direction and the closest triangle's
+    normal is taken."""
     _check_target_type("residual_jacobian", target, _TARGET_TYPES)
     if isinstance(target, DistanceMap):
         return target(P)[1]
     if isinstance(target, AnalyticSphere):
         return target.jacobian(P)
-    _, I = closest_points(P, target)
-    V, F = target.vertices, target.triangles[I]
-    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    n /= np.linalg.norm(n, axis=1)[:, None]
-    return n[:, :, None] * n[:, None, :]
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    C, I = closest_points(P, target)
+    m = P - C
+    dist = np.linalg.norm(m, axis=1)
+    V = target.vertices
+    tiny = dist <= ZERO_DISTANCE * float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    m[~tiny] /= dist[~tiny, None]
+    if np.any(tiny):
+        F = target.triangles[I[tiny]]
+        n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+        m[tiny] = n / np.linalg.norm(n, axis=1)[:, None]
+    return m[:, :, None] * m[:, None, :]
 
 
 def check_targets(surface_names: Sequence[str], targets: Mapping[str, Target]) -> None:

@@ -1383,10 +1383,11 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
 def _normal_jacobians(rf: ReducedFunctional, x: np.ndarray) -> dict[str, np.ndarray]:
     """n nᵀ per owned moving vertex, n the unit vertex normal of the deformed moving surface
     at x: the Gauss–Newton model of a distance residual for the stopping rule's scales.
-    Not the closest target triangle's normal (``residual_jacobian``): at a vertex lying on
-    a target vertex or edge — every force node after the Dirichlet start, every vertex at
-    a same-mesh optimum — which triangle is closest is a tie that the last bits of the
-    solve decide, so the scales would differ between runs and rank counts. Collective."""
+    Not ``residual_jacobian``: at a vertex lying on its target — every force node after
+    the Dirichlet start, every vertex at a same-mesh optimum — d has no direction, and the
+    closest triangle's normal it falls back on is a tie between the triangles at that
+    target vertex or edge that the last bits of the solve decide, so the scales would
+    differ between runs and rank counts. Collective."""
     fp = rf.fp
     ev = rf.evaluate(x)
     out = {}

@@ -271,6 +271,30 @@ def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
     assert 1e-6 < 1e-3 * ser["std"], ser  # the bound is small against the uncertainty
 
 
+@pytest.mark.serial
+def test_noisy_polynomial_estimate_is_continuous_in_its_start(md):
+    """The noisy polynomial case of the serial = parallel test, started from initial E 200
+    and from 200 (1 − 1e-9) and 200 (1 + 1e-12) (perturbations of the size that 1 and 2
+    ranks' rounding reaches after some iterations): the recovered E agree to 1e-6.
+
+    When the residual Jacobian was the closest target triangle's n nᵀ, the start
+    200 (1 − 1e-9) ended 4.4e-5 away (200 (1 + 1e-12): 6.3e-7), on 0.5.2: one moving vertex
+    above a target edge switched between the edge's two triangles (normals 4.5° apart), the
+    profiled Gauss–Newton model's valley step changed by 3 %, and E after it by that much —
+    the 2-rank CI run's failure of the serial = parallel test (4.4e-5). The Jacobian is now
+    m mᵀ with m = d/|d|, which does not depend on which triangle the search reports."""
+    opts = EstimateOptions(force_basis="polynomial", force_degree=3, noise_fraction=0.1)
+    E = {}
+    for k in (0.0, -1e-9, 1e-12):
+        rec, _, rf = table1_case(md, true_E=100.0, initial_E=200.0 * (1.0 + k), mesh_size=H,
+                                 options=opts, noise=0.0375, seed=3, denoise=1.2, smooth=2)
+        rf.fp.destroy()
+        assert rec["reason"] == "converged", rec
+        E[k] = rec["recovered_E"]
+    for k in (-1e-9, 1e-12):
+        assert abs(math.log(E[k] / E[0.0])) <= 1e-6, E
+
+
 def test_profiled_lnE_model(md):
     """The profiled Gauss–Newton model of ln E on a noisy case with a polynomial basis:
     its Jᵀr equals the adjoint gradient (the same derivatives by another route: re-solves
@@ -288,10 +312,12 @@ def test_profiled_lnE_model(md):
     prof = rf.profiled_lnE(x, D)
     n = 1 + B.shape[1] + rf.n_c
     assert prof.hessian.shape == (n, n) and prof.gradient.shape == (n,)
-    # to 1e-2: a vertex whose closest point is on a target edge or corner has the Jacobian
-    # d̂d̂ᵀ, not the facet's nnᵀ (measured 7e-3 of the largest component); a wrong column
-    # (sign, a missing S, a rigid mode) is off by the size of the gradient
-    assert np.allclose(prof.jtr, prof.gradient, rtol=0, atol=1e-2 * np.abs(prof.gradient).max())
+    # the residual Jacobian is m mᵀ with m = d/|d| (also where the closest point is on a
+    # target edge or corner, which the closest facet's n nᵀ was off by 7e-3 of the largest
+    # component), so Jᵀr is the gradient to the solves' rounding; a wrong column (sign, a
+    # missing S, a rigid mode) is off by the size of the gradient
+    # (measured 6e-16 relative)
+    assert np.allclose(prof.jtr, prof.gradient, rtol=0, atol=1e-10 * np.abs(prof.gradient).max())
     _, curv = rf.lnE_gauss_newton_steps(x, with_curvature=True)
     assert prof.hessian[0, 0] == pytest.approx(curv[0], rel=1e-10)
     assert 1.0 / prof.inverse_curvature[0] < prof.hessian[0, 0]

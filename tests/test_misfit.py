@@ -17,8 +17,8 @@ from conftest import match_points
 from femreg_fenicsx import ForwardProblem, TargetError
 from femreg_fenicsx.misfit import (DistanceMap, TargetSurface, check_targets,
                                    closest_point_backend, closest_points,
-                                   jet_denoise, point_triangle_closest, residuals,
-                                   sphere_target)
+                                   jet_denoise, point_triangle_closest,
+                                   residual_jacobian, residuals, sphere_target)
 from femreg_fenicsx.misfit import _merge_duplicates
 from femreg_fenicsx.reduced import ReducedFunctional
 
@@ -127,6 +127,81 @@ def test_libigl_and_scipy_backends_agree():
 def test_unknown_backend():
     with pytest.raises(TargetError, match="backend"):
         closest_points(np.zeros((1, 3)), sphere_target("s", 1.0, subdivisions=1), backend="cgal")
+
+
+def _edge_points(target: TargetSurface, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points above the midpoints of edges that two triangles share, along the mean of
+    their normals, whose closest point is that midpoint (a tie between the two triangles;
+    where the surface is convex), and the two triangles' unit normals (k, 2, 3)."""
+    V, F = target.vertices, target.triangles
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    n *= np.sign(np.einsum("ij,ij->i", n, V[F].mean(axis=1) - V.mean(axis=0)))[:, None]
+    seen: dict[tuple[int, int], int] = {}
+    P, M, N = [], [], []
+    for t, tri in enumerate(F[:200]):
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            e = (min(tri[a], tri[b]), max(tri[a], tri[b]))
+            if e in seen:
+                m = n[t] + n[seen[e]]
+                M.append(0.5 * (V[e[0]] + V[e[1]]))
+                P.append(M[-1] + offset * m / np.linalg.norm(m))
+                N.append((n[t], n[seen[e]]))
+            else:
+                seen[e] = t
+    P, M, N = np.array(P), np.array(M), np.array(N)
+    on_edge = np.linalg.norm(closest_points(P, target)[0] - M, axis=1) < 1e-12
+    return P[on_edge], N[on_edge]
+
+
+@pytest.mark.serial
+def test_residual_jacobian_is_the_distance_gradient_and_tie_free():
+    """The Gauss–Newton Jacobian of a triangle target is m mᵀ, m = d/|d|: Jᵀd = d (the
+    exact gradient) at every point, the closest triangle's n nᵀ inside a triangle, and
+    above an edge that two triangles share (a tie: the last bits of P decide which one the
+    search reports) it is the same whichever wins, not either triangle's n nᵀ. On its
+    target (d = 0) a point gets a triangle's n nᵀ."""
+    target = ellipsoid_target()
+    P = query_points(target)[:-1]  # (not the centre: equidistant from many triangles)
+    J = residual_jacobian(P, target)
+    d, g = residuals(P, target)
+    np.testing.assert_allclose(np.einsum("nij,ni->nj", J, d), g, atol=1e-13)
+    # rank-one orthogonal projectors
+    np.testing.assert_allclose(np.einsum("nij,njk->nik", J, J), J, atol=1e-13)
+    np.testing.assert_allclose(np.trace(J, axis1=1, axis2=2), 1.0, atol=1e-13)
+    # inside a triangle (points just off the triangle centroids): the triangle's normal
+    V, F = target.vertices, target.triangles
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    Q = V[F].mean(axis=1) + 1e-4 * n
+    _, I = closest_points(Q, target)
+    inside = I == np.arange(len(F))
+    assert inside.sum() > 0.9 * len(F)
+    np.testing.assert_allclose(residual_jacobian(Q[inside], target),
+                               n[inside][:, :, None] * n[inside][:, None, :], atol=1e-9)
+    # above shared edges: the direction of d, between the two normals
+    E, N = _edge_points(target, 0.05)
+    assert len(E) > 50
+    JE = residual_jacobian(E, target)
+    dE, _ = residuals(E, target)
+    m = dE / np.linalg.norm(dE, axis=1)[:, None]
+    np.testing.assert_allclose(JE, m[:, :, None] * m[:, None, :], atol=1e-13)
+    mean = N.sum(axis=1) / np.linalg.norm(N.sum(axis=1), axis=1)[:, None]
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", m, mean)), 1.0, atol=1e-12)
+    bent = np.einsum("ij,ij->i", N[:, 0], N[:, 1]) < 1 - 1e-4  # the normals differ
+    assert bent.sum() > 50
+    for k in range(2):
+        face = N[bent, k, :, None] * N[bent, k, None, :]
+        assert np.min(np.abs(JE[bent] - face).max(axis=(1, 2))) > 1e-5
+    # the same surface with its triangles in another order: the same Jacobian above the ties
+    perm = np.random.default_rng(1).permutation(len(F))
+    other = TargetSurface(name="ellipsoid", vertices=V, triangles=F[perm][:, [1, 2, 0]])
+    np.testing.assert_allclose(residual_jacobian(E, other), JE, atol=1e-12)
+    # on the target: a triangle's normal
+    on = residual_jacobian(V[:5], target)
+    np.testing.assert_allclose(np.trace(on, axis1=1, axis2=2), 1.0, atol=1e-13)
+    _, I = closest_points(V[:5], target)
+    np.testing.assert_allclose(on, n[I][:, :, None] * n[I][:, None, :], atol=1e-13)
 
 
 # --- the icosphere and Φ on a sphere -----------------------------------------------------------

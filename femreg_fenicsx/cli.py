@@ -272,7 +272,8 @@ def _options(args: argparse.Namespace) -> Any:
                            block_iterations=args.block_iterations, hold=args.hold,
                            force_basis=args.force_basis, force_degree=args.force_degree,
                            force_modes=args.force_modes, noise=args.noise_level,
-                           noise_fraction=_noise_fraction(args))
+                           noise_fraction=_noise_fraction(args),
+                           valley_steps=args.valley_steps)
 
 
 def _noise_fraction(args: argparse.Namespace) -> float:
@@ -774,6 +775,11 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                         "displacements (default with nodal forces; the forces follow E "
                         "through the Dirichlet-to-Neumann map) or the forces (the paper's; "
                         "default with a --force-basis)")
+    p.add_argument("--valley-steps", type=int, default=3, metavar="N",
+                   help="after convergence, at most N steps along a valley where E and the "
+                        "forces trade off, where the profiled Gauss-Newton model says E would "
+                        "still move (each kept only if the misfit fell; default 3, 0: only "
+                        "warn of the valley)")
     p.add_argument("--two-trial", action="store_true", help="the paper's two-trial scheme")
     p.add_argument("--reuse", default=None, choices=["refactor", "krylov"],
                    help="after an E change: CG preconditioned by the kept factorization of the "

@@ -362,6 +362,8 @@ def test_no_refactor_budget_is_accepted(box_scene, box_mesh):
     (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75",
       "--force-degree", "-1"], ["force_degree", "integer >= 0"]),
     (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75",
+      "--valley-steps", "-1"], ["valley_steps", "integer >= 0"]),
+    (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75",
       "--noise-fraction", "inf"], ["--noise-fraction", "finite"]),
     (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75",
       "--resume", "--overwrite"], ["--resume", "--overwrite"]),

@@ -739,7 +739,8 @@ def test_cli_table1_outputs(shared_tmp, capsys):
     """femreg table1 cut to 3 iterations a case (and to two cases where --cases exists):
     json, markdown beside the paper's, plot."""
     out = shared_tmp / "t1"
-    args = ["table1", "-o", str(out), "--mesh-size", str(H), "--max-iterations", "3"]
+    args = ["table1", "-o", str(out), "--mesh-size", str(H), "--max-iterations", "3",
+            "--valley-steps", "1"]
     cases = PAPER_TABLE1["true_E"], PAPER_TABLE1["initial_E"]
     if _subcommand_has("table1", "--cases"):  # a newer option: only two cases then
         args += ["--cases", "100,450"]
@@ -753,6 +754,7 @@ def test_cli_table1_outputs(shared_tmp, capsys):
     assert all(c["iterations"] <= 3 for c in data["cases"])
     assert all(set(c) >= {"recovered_E", "rel_error", "seconds"} for c in data["cases"])
     assert data["options"]["max_iterations"] == 3 and data["ranks"] == comm.size
+    assert data["options"]["valley_steps"] == 1
     text = (out / "table1.md").read_text()
     assert f"mesh size {H}" in text and "The paper (Table 1):" in text
     assert text.count("\n| 450 | 500 |") == 2  # our row and the paper's

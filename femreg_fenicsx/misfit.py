@@ -157,6 +157,18 @@ class TargetSurface:
                 cache[backend] = _ScipyClosest(self.vertices, self.triangles)
         return cache[backend]
 
+    def _vertex_normals(self) -> np.ndarray:
+        """Unit vertex normals (the given ``normals``, else :func:`vertex_normals`; signs
+        arbitrary), computed on first use and kept with the search structures."""
+        cache = self.__dict__.get(_SEARCH_CACHE)
+        if cache is None:
+            cache = {}
+            object.__setattr__(self, _SEARCH_CACHE, cache)
+        if "vertex_normals" not in cache:
+            cache["vertex_normals"] = (self.normals if self.normals is not None
+                                       else vertex_normals(self.vertices, self.triangles))
+        return cache["vertex_normals"]
+
     @classmethod
     def from_file(cls, path: Path | str, name: str) -> TargetSurface:
         """Read a triangle surface (STL, PLY, OBJ, VTK, …) with meshio; duplicate vertices
@@ -864,7 +876,7 @@ def residuals(P: np.ndarray, target: Target) -> tuple[np.ndarray, np.ndarray]:
 
 
 #: below this fraction of the target's bounding-box diagonal a distance vector has no
-#: direction to trust (:func:`residual_jacobian` then takes the closest triangle's normal)
+#: direction to trust (:func:`residual_jacobian` then takes the interpolated vertex normal)
 ZERO_DISTANCE = 1e-9
 
 
@@ -880,8 +892,10 @@ def residual_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
     which one the search returns, and their normals differ (measured: one vertex's switch
     between two normals 4.5° apart moved a profiled ln E step by 3 % and a run's E by
     4.4e-5 between 1 and 2 ranks). At a distance below :data:`ZERO_DISTANCE` of the
-    target's size (a vertex on its target) d has no direction and the closest triangle's
-    normal is taken."""
+    target's size (a vertex on its target: every vertex at the truth of same-mesh exact
+    targets) d has no direction, and m is the target's vertex normals interpolated at the
+    closest point — not a triangle's normal, which at a target vertex is one of its fan's,
+    picked by the tie."""
     _check_target_type("residual_jacobian", target, _TARGET_TYPES)
     if isinstance(target, DistanceMap):
         return target(P)[1]
@@ -895,10 +909,29 @@ def residual_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
     tiny = dist <= ZERO_DISTANCE * float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
     m[~tiny] /= dist[~tiny, None]
     if np.any(tiny):
-        F = target.triangles[I[tiny]]
-        n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-        m[tiny] = n / np.linalg.norm(n, axis=1)[:, None]
+        m[tiny] = _interpolated_normals(target, C[tiny], I[tiny])
     return m[:, :, None] * m[:, None, :]
+
+
+def _interpolated_normals(target: TargetSurface, C: np.ndarray, I: np.ndarray) -> np.ndarray:
+    """Unit normals (up to sign) at points C on triangles I of ``target``: the vertex
+    normals of each triangle interpolated with C's barycentric coordinates, each turned to
+    the side of the vertex of largest weight (the signs of vertex normals are arbitrary).
+    Where C is on an edge or a vertex, whichever of the triangles sharing it I names gives
+    the same line (the same vertex normals, the same weights; a pair turned either way
+    spans the same line)."""
+    V, F = target.vertices, target.triangles[I]
+    A, B, D = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    N = target._vertex_normals()[F]  # (k, 3 vertices, 3)
+    # barycentric coordinates of C (in the triangle's plane)
+    M = np.stack([B - A, D - A], axis=2)
+    vw = np.linalg.solve(np.einsum("kia,kib->kab", M, M),
+                         np.einsum("kia,ki->ka", M, C - A)[:, :, None])[:, :, 0]
+    lam = np.clip(np.c_[1.0 - vw.sum(axis=1), vw], 0.0, 1.0)
+    ref = N[np.arange(len(F)), np.argmax(lam, axis=1)]
+    N = N * np.where(np.einsum("kvi,ki->kv", N, ref) < 0, -1.0, 1.0)[:, :, None]
+    m = np.einsum("kv,kvi->ki", lam, N)
+    return m / np.linalg.norm(m, axis=1)[:, None]
 
 
 def check_targets(surface_names: Sequence[str], targets: Mapping[str, Target]) -> None:

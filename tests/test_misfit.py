@@ -18,7 +18,8 @@ from femreg_fenicsx import ForwardProblem, TargetError
 from femreg_fenicsx.misfit import (DistanceMap, TargetSurface, check_targets,
                                    closest_point_backend, closest_points,
                                    jet_denoise, point_triangle_closest,
-                                   residual_jacobian, residuals, sphere_target)
+                                   residual_jacobian, residuals, sphere_target,
+                                   vertex_normals)
 from femreg_fenicsx.misfit import _merge_duplicates
 from femreg_fenicsx.reduced import ReducedFunctional
 
@@ -160,7 +161,7 @@ def test_residual_jacobian_is_the_distance_gradient_and_tie_free():
     exact gradient) at every point, the closest triangle's n nᵀ inside a triangle, and
     above an edge that two triangles share (a tie: the last bits of P decide which one the
     search reports) it is the same whichever wins, not either triangle's n nᵀ. On its
-    target (d = 0) a point gets a triangle's n nᵀ."""
+    target (d = 0, no direction) a point gets the vertex normals interpolated, tie-free too."""
     target = ellipsoid_target()
     P = query_points(target)[:-1]  # (not the centre: equidistant from many triangles)
     J = residual_jacobian(P, target)
@@ -197,11 +198,18 @@ def test_residual_jacobian_is_the_distance_gradient_and_tie_free():
     perm = np.random.default_rng(1).permutation(len(F))
     other = TargetSurface(name="ellipsoid", vertices=V, triangles=F[perm][:, [1, 2, 0]])
     np.testing.assert_allclose(residual_jacobian(E, other), JE, atol=1e-12)
-    # on the target: a triangle's normal
+    # on the target (d = 0): at a vertex its vertex normal, at an edge's midpoint the mean
+    # of its two vertices' normals — whichever triangle of the fan the search reports
+    N = vertex_normals(V, F)
     on = residual_jacobian(V[:5], target)
-    np.testing.assert_allclose(np.trace(on, axis1=1, axis2=2), 1.0, atol=1e-13)
-    _, I = closest_points(V[:5], target)
-    np.testing.assert_allclose(on, n[I][:, :, None] * n[I][:, None, :], atol=1e-13)
+    np.testing.assert_allclose(on, N[:5, :, None] * N[:5, None, :], atol=1e-12)
+    np.testing.assert_allclose(residual_jacobian(V[:5], other), on, atol=1e-12)
+    a, b = F[:20, 0], F[:20, 1]
+    mid = N[a] + N[b] * np.sign(np.einsum("ij,ij->i", N[a], N[b]))[:, None]
+    mid /= np.linalg.norm(mid, axis=1)[:, None]
+    on = residual_jacobian(0.5 * (V[a] + V[b]), target)
+    np.testing.assert_allclose(on, mid[:, :, None] * mid[:, None, :], atol=1e-9)
+    np.testing.assert_allclose(residual_jacobian(0.5 * (V[a] + V[b]), other), on, atol=1e-9)
 
 
 # --- the icosphere and Φ on a sphere -----------------------------------------------------------

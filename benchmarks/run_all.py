@@ -73,6 +73,8 @@ BENCHES = (
           what="P1 / P2 / P2-P1: recovered-E error against cost on analytic targets"),
     Bench("noise", "bench_noise.py", what="Table 1 on noisy targets against the linearized bound"),
     Bench("force_basis", "bench_force_basis.py", what="force bases on loads outside them"),
+    Bench("tube", "bench_tube.py", full=("--max-iterations", "1500"),
+          what="a curved tube: force bases, identifiability and recovered E per load"),
     Bench("uncertainty", "bench_uncertainty.py", quick=("--seeds", "2", "--true-E", "50",
                                                          "--initial-E", "100"),
           what="reported standard deviation of E against the observed scatter"),

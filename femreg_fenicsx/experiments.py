@@ -36,7 +36,7 @@ from femreg_fenicsx.reduced import ReducedFunctional
 from femreg_fenicsx.scene import Scene
 
 __all__ = ["PAPER_TABLE1", "TARGET_KINDS", "analytic_targets", "inward_radial",
-           "synthetic_targets", "table1", "table1_case", "sensitivity_study"]
+           "synthetic_targets", "table1", "table1_case", "sensitivity_study", "tube_forces"]
 
 log = logging.getLogger(__name__)
 
@@ -70,32 +70,71 @@ def inward_radial(magnitude: float, center: Sequence[float] = (0.0, 0.0, 0.0)):
     return fn
 
 
+def tube_forces(fp: ForwardProblem, bending: float = 1.0, pinch: float = 0.0) -> np.ndarray:
+    """Nodal forces of smooth self-equilibrated loads on a tube bent about the z axis
+    (:func:`~femreg_fenicsx.mesh.curved_tube_scene`), φ the polar angle of a force node
+    about the z axis (the tube spans −φ_max … φ_max about +x):
+
+    * ``bending``: a traction ``bending`` cos(π φ / φ_max) e_r(φ), e_r = (cos φ, sin φ, 0):
+      the middle pushed away from the bend's centre, the ends towards it — the bend opens;
+    * ``pinch``: a pressure ``pinch`` cos²(π φ / 2 φ_max) n_z², n the outward normal:
+      the tube's top and bottom pressed together around its middle (symmetric about z = 0,
+      so it does not bend the tube in its plane) — the cross-section squeezed.
+
+    Each node's share of the surface is that of the P1-consistent pressure load; the rigid
+    part (net force and moment) is projected off. Global force vector. Collective (the
+    lumped areas)."""
+    p = fp.pressure_forces(1.0).reshape(-1, 3)  # inward normal × the node's area share
+    area = np.linalg.norm(p, axis=1)
+    X = fp.forces.coords
+    if len(X) == 0:
+        return np.zeros(0)
+    phi = np.arctan2(X[:, 1], X[:, 0])
+    phi_max = float(np.abs(phi).max())
+    if not 0.0 < phi_max < 0.95 * np.pi:
+        raise FemregError(f"tube_forces: the force nodes span polar angles up to "
+                          f"{np.degrees(phi_max):.1f}°, expected a tube bent about the z axis "
+                          "on the +x side, clear of the −x axis (0 < φ_max < 171°)")
+    e_r = np.c_[np.cos(phi), np.sin(phi), np.zeros_like(phi)]
+    f = (bending * area * np.cos(np.pi * phi / phi_max))[:, None] * e_r
+    if pinch:
+        nz2 = (p[:, 2] / np.where(area > 0, area, 1.0)) ** 2
+        f = f + (pinch * nz2 * np.cos(0.5 * np.pi * phi / phi_max) ** 2)[:, None] * p
+    f = f.ravel()
+    Q = fp.force_rigid_basis()
+    return f - Q @ (Q.T @ f)
+
+
 def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, float],
                       inward: float | None = None, pressure: float | None = None,
+                      tube: tuple[float, float] | None = None,
                       noise: float = 0.0, seed: int = 0, denoise: float = 0.0,
                       smooth: int = 0) -> dict[str, TargetSurface]:
     """Targets from a forward run with the true E: the deformed moving surfaces.
 
     The load is an inward radial displacement of ``inward`` on the force boundaries (the
-    paper's 0.75, the default when neither is given), or a uniform ``pressure``. ``meshdata`` may be a finer mesh than the one
-    used for estimation (no inverse crime). ``noise``: standard deviation of Gaussian noise
+    paper's 0.75, the default when none is given), a uniform ``pressure``, or a curved
+    tube's :func:`tube_forces` of ``tube`` = (bending, pinch). ``meshdata`` may be a
+    finer mesh than the one used for estimation (no inverse crime). ``noise``: standard deviation of Gaussian noise
     added to every target vertex, in all three directions (same on all ranks: seeded).
     ``denoise``: radius of the local quadric fit that then denoises each target (see
     :meth:`TargetSurface.denoised`; 0: none). ``smooth``: refine each target onto its
     PN-triangle patches this many levels (removes the facet bias of targets from another
     mesh, see :meth:`TargetSurface.smoothed`).
     """
-    if inward is not None and pressure is not None:
-        raise FemregError("synthetic_targets: give at most one of inward and pressure")
-    if inward is None and pressure is None:
+    if sum(v is not None for v in (inward, pressure, tube)) > 1:
+        raise FemregError("synthetic_targets: give at most one of inward, pressure and tube")
+    if inward is None and pressure is None and tube is None:
         inward = 0.75
     fp = forward_problem(scene.with_E(dict(E_true)), meshdata,
                         options_prefix="femreg_target_")
     if inward is not None:
         u, _ = fp.solve_prescribed({b.name: inward_radial(inward)
                                     for b in scene.boundaries_with("force")})
-    else:
+    elif pressure is not None:
         u = fp.solve_forces(fp.pressure_forces(pressure))
+    else:
+        u = fp.solve_forces(tube_forces(fp, *tube))
     rng = np.random.default_rng(seed)
     targets = {}
     for name, nodes in fp.surfaces.items():

@@ -12,6 +12,7 @@ from mpi4py import MPI
 
 import dataclasses
 import logging
+import math
 import signal
 import tempfile
 from collections.abc import Callable
@@ -28,7 +29,8 @@ from femreg_fenicsx.exceptions import FemregError, SceneError
 from femreg_fenicsx.scene import Boundary, MeshSpec, Scene, Subdomain
 
 __all__ = ["BUILDERS", "COOK_CORNERS", "MeshData", "build", "cached_msh", "check_gmsh_model",
-           "check_tags", "cook_membrane_scene", "for_scene", "hollow_sphere_scene",
+           "check_tags", "cook_membrane_scene", "curved_tube_scene", "for_scene",
+           "hollow_sphere_scene",
            "layered_box_scene", "load", "two_spheres", "two_spheres_scene", "write_msh",
            "PELVIS", "PELVIS_CELL_TAGS", "PELVIS_FACET_TAGS", "PELVIS_NU", "PelvisGeometry",
            "pelvis_phantom_scene"]
@@ -182,6 +184,76 @@ def _hollow_sphere_model(inner_radius: float = 1.0, outer_radius: float = 2.0,
     gmsh.model.setPhysicalName(2, 2, "inner_wall")
     gmsh.model.addPhysicalGroup(2, [outer_s], 3)
     gmsh.model.setPhysicalName(2, 3, "outer_wall")
+    _mesh_options(h)
+    gmsh.model.mesh.generate(3)
+
+
+def _curved_capsule(bend_radius: float, radius: float, angle: float) -> int:
+    """An OCC torus segment about the z axis (centre line the circle of radius
+    ``bend_radius`` in z = 0, from polar angle −angle/2 to angle/2) with a half-sphere cap
+    at each end, fused: a bent capsule with a smooth (tangent-continuous) surface."""
+    occ = gmsh.model.occ
+    torus = occ.addTorus(0.0, 0.0, 0.0, bend_radius, radius, angle=angle)
+    occ.rotate([(3, torus)], 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, -0.5 * angle)
+    caps = [(3, occ.addSphere(bend_radius * math.cos(a), bend_radius * math.sin(a), 0.0, radius))
+            for a in (-0.5 * angle, 0.5 * angle)]
+    fused, _ = occ.fuse([(3, torus)], caps)
+    if len(fused) != 1:
+        raise SceneError(f"curved_tube: fusing a torus segment and its caps gave {len(fused)} "
+                         "volumes, expected 1")
+    return fused[0][1]
+
+
+def _curved_tube_model(bend_radius: float = 5.0, outer_radius: float = 1.25,
+                       core_radius: float = 0.75, angle_deg: float = 120.0,
+                       core_angle_deg: float = 90.0, mesh_size: float = 0.4) -> None:
+    """A bent tube with a core (current gmsh model): a long curved organ (a rectum-like
+    shape) for force bases on surfaces that global polynomials fit poorly.
+
+    The sheath is a bent capsule — a torus segment of tube radius ``outer_radius`` whose
+    centre line is an arc of radius ``bend_radius`` about the z axis in z = 0, spanning
+    ``angle_deg`` about the +x axis, with half-sphere end caps; the core a shorter
+    (``core_angle_deg``) and thinner (``core_radius``) one inside it, fragmented so the
+    interface is conforming. Both surfaces are smooth (no edges), as an organ's.
+
+    Volume tags 1 ``"core"`` and 2 ``"sheath"``; facet tags 3 ``"core_surface"`` (the
+    interface) and 4 ``"outer_surface"``.
+    """
+    R = _check_size("curved_tube", "bend_radius", bend_radius)
+    b = _check_size("curved_tube", "outer_radius", outer_radius)
+    a = _check_size("curved_tube", "core_radius", core_radius)
+    h = _check_size("curved_tube", "mesh_size", mesh_size)
+    t = math.radians(_check_size("curved_tube", "angle_deg", angle_deg))
+    tc = math.radians(_check_size("curved_tube", "core_angle_deg", core_angle_deg))
+    if not a < b < R:
+        raise SceneError(f"curved_tube: need core_radius < outer_radius < bend_radius, got "
+                         f"{a}, {b}, {R}")
+    # (each capsule is the set of points within its radius of its arc, so the core lies
+    # inside the sheath, a wall of outer_radius − core_radius all round)
+    if not tc <= t:
+        raise SceneError(f"curved_tube: need core_angle_deg <= angle_deg, got "
+                         f"{core_angle_deg}, {angle_deg}")
+    if not 2.0 * R * math.sin(0.5 * (2.0 * math.pi - t)) > 2.0 * b or t >= 2.0 * math.pi:
+        raise SceneError(f"curved_tube: angle_deg = {angle_deg} brings the tube's ends "
+                         f"within 2 outer_radius = {2 * b} of each other")
+    occ = gmsh.model.occ
+    sheath = _curved_capsule(R, b, t)
+    core = _curved_capsule(R, a, tc)
+    occ.fragment([(3, sheath)], [(3, core)])
+    occ.synchronize()
+    vols = gmsh.model.getEntities(3)
+    if len(vols) != 2:
+        raise SceneError(f"curved_tube: gmsh made {len(vols)} volumes, expected 2")
+    masses = {tag: occ.getMass(3, tag) for _, tag in vols}
+    core_v, sheath_v = sorted(masses, key=masses.get)
+    core_s = [tag for _, tag in gmsh.model.getBoundary([(3, core_v)], oriented=False)]
+    all_s = {tag for _, tag in gmsh.model.getBoundary([(3, sheath_v)], oriented=False)}
+    outer_s = sorted(all_s - set(core_s))
+    for dim, tags, tag, name in ((3, [core_v], 1, "core"), (3, [sheath_v], 2, "sheath"),
+                                 (2, core_s, 3, "core_surface"),
+                                 (2, outer_s, 4, "outer_surface")):
+        gmsh.model.addPhysicalGroup(dim, tags, tag)
+        gmsh.model.setPhysicalName(dim, tag, name)
     _mesh_options(h)
     gmsh.model.mesh.generate(3)
 
@@ -465,6 +537,7 @@ BUILDERS: dict[str, Callable[..., None]] = {"two_spheres": _two_spheres_model,
                                             "layered_box": _layered_box_model,
                                             "hollow_sphere": _hollow_sphere_model,
                                             "cook_membrane": _cook_membrane_model,
+                                            "curved_tube": _curved_tube_model,
                                             "pelvis_phantom": _pelvis_phantom_model}
 
 
@@ -781,6 +854,25 @@ def layered_box_scene(*, E_bottom: float = 10.0, E_top: float = 50.0, nu: float 
                     Boundary(tag=4, name="top_face", role="force"),
                     Boundary(tag=5, name="bottom_face", role="fixed", moving=False),
                     Boundary(tag=6, name="sides", role="free", moving=False)),
+        mesh=spec, base_dir=base_dir)
+
+
+def curved_tube_scene(*, E_core: float = 100.0, E_sheath: float = 10.0, nu_core: float = 0.40,
+                      nu_sheath: float = 0.35, mesh_size: float = 0.4,
+                      msh_file: str | None = None, base_dir: Path | str = ".",
+                      **geometry: float) -> Scene:
+    """A bent tube with a stiffer core (the ``curved_tube`` builder; ``geometry``: its
+    bend_radius, outer_radius, core_radius, angle_deg, core_angle_deg): the two-sphere
+    scene's roles on a long curved shape. The sheath's E is the reference; forces act on
+    the outer surface; both surfaces are moving surfaces; floating (no fixed boundary)."""
+    spec = (MeshSpec(builder="curved_tube", params={"mesh_size": mesh_size, **geometry})
+            if msh_file is None else MeshSpec(file=msh_file))
+    return Scene(
+        name="curved_tube",
+        subdomains=(Subdomain(tag=1, name="core", E=E_core, nu=nu_core),
+                    Subdomain(tag=2, name="sheath", E=E_sheath, nu=nu_sheath, reference=True)),
+        boundaries=(Boundary(tag=3, name="core_surface", role="free"),
+                    Boundary(tag=4, name="outer_surface", role="force")),
         mesh=spec, base_dir=base_dir)
 
 

@@ -263,10 +263,9 @@ def test_serial_equals_parallel_noisy_polynomial(sphere_msh, md):
     assert par["dofs"] == ser["dofs"]
     assert par["reason"] == ser["reason"] == "converged", (par, ser)
     assert abs(math.log(par["E"] / ser["E"])) <= 1e-6, (par, ser)
-    # the reported σ to 1e-3 only: its Gauss–Newton Jacobian takes each vertex's closest
-    # facet normal, and at a vertex near a facet edge a last-digit difference can pick the
-    # neighbour (measured under mpirun on 0.9: 2 of 57 runs 5e-6 and 1.4e-5 apart, E still
-    # within 1e-6)
+    # the reported σ to 1e-3 (loose: when its Gauss–Newton Jacobian took each vertex's
+    # closest facet normal, a vertex above a facet edge could pick the neighbour, measured
+    # under mpirun on 0.9 in 2 of 57 runs 5e-6 and 1.4e-5 apart; now m mᵀ, tie-free)
     assert par["std"] == pytest.approx(ser["std"], rel=1e-3)
     assert 1e-6 < 1e-3 * ser["std"], ser  # the bound is small against the uncertainty
 

@@ -82,25 +82,27 @@ def say(*args: object) -> None:
         print(*args, flush=True)
 
 
-def scaled_load(fp: ForwardProblem, load: str) -> tuple[float, float]:
-    """The load's (bending, pinch) scaled to a largest outer displacement of LARGEST."""
-    u = fp.solve_forces(tube_forces(fp, *LOADS[load]))
-    top = float(np.linalg.norm(fp.surface_displacement(u, "outer_surface"), axis=1).max())
-    u.destroy()
-    scale = LARGEST / comm.allreduce(top, op=MPI.MAX)
-    return tuple(scale * v for v in LOADS[load])
+_SCALED: dict[str, tuple[float, float]] = {}  # per load (one scene and mesh per process)
 
 
-def true_forces(fp: ForwardProblem, load: str) -> np.ndarray:
-    return tube_forces(fp, *scaled_load(fp, load))
+def scaled_load(scene, md, load: str) -> tuple[float, float]:
+    """The load's (bending, pinch) scaled to a largest outer displacement of LARGEST at the
+    true E (one forward solve per load, kept)."""
+    if load not in _SCALED:
+        fp = ForwardProblem(scene.with_E({"core": TRUE_E}), md)
+        u = fp.solve_forces(tube_forces(fp, *LOADS[load]))
+        top = float(np.linalg.norm(fp.surface_displacement(u, "outer_surface"), axis=1).max())
+        u.destroy()
+        fp.destroy()
+        scale = LARGEST / comm.allreduce(top, op=MPI.MAX)
+        _SCALED[load] = tuple(scale * v for v in LOADS[load])
+    return _SCALED[load]
 
 
 def make_targets(scene, md, load: str, noise: float, seed: int, h: float) -> dict[str, Any]:
-    fp = ForwardProblem(scene.with_E({"core": TRUE_E}), md)
-    tube = scaled_load(fp, load)
-    fp.destroy()
-    return synthetic_targets(scene, md, E_true={"core": TRUE_E}, tube=tube, noise=noise,
-                             seed=seed, denoise=1.5 * h if noise > 0 else 0.0,
+    return synthetic_targets(scene, md, E_true={"core": TRUE_E},
+                             tube=scaled_load(scene, md, load), noise=noise, seed=seed,
+                             denoise=1.5 * h if noise > 0 else 0.0,
                              smooth=2 if noise > 0 else 0)
 
 
@@ -118,7 +120,7 @@ def part_span(scene, md, degrees: list[int], ks: list[int]) -> list[dict[str, An
         rf = ReducedFunctional(ForwardProblem(scene.with_E({"core": TRUE_E}), md), targets)
         fp = rf.fp
         dtn = fp.dirichlet_to_neumann()
-        w = rf.project_forces(dtn.displacement_of(true_forces(fp, load)))
+        w = rf.project_forces(dtn.displacement_of(tube_forces(fp, *scaled_load(scene, md, load))))
         for name in [f"polynomial d={d}" for d in degrees] + [f"LB k={k}" for k in ks]:
             B = basis_of(rf, name)
             r = w - B @ (B.T @ w)
@@ -138,7 +140,7 @@ def part_identify(scene, md) -> list[dict[str, Any]]:
         targets = make_targets(scene, md, load, 0.0, 0, 0.0)
         rf = ReducedFunctional(ForwardProblem(scene.with_E({"core": TRUE_E}), md), targets)
         fp = rf.fp
-        x = rf.join(np.array([TRUE_E]), true_forces(fp, load))
+        x = rf.join(np.array([TRUE_E]), tube_forces(fp, *scaled_load(scene, md, load)))
         for name in BASES:
             t0 = time.perf_counter()
             if name == "nodal":

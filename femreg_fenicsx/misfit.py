@@ -139,15 +139,21 @@ class TargetSurface:
                 state[key] = _frozen_copy(state[key], state[key].dtype)
         self.__dict__.update(state)
 
+    def _kept(self) -> dict[str, object]:
+        """What is derived from this surface once and kept with it (search structures,
+        vertex normals): not pickled, not compared."""
+        cache = self.__dict__.get(_SEARCH_CACHE)
+        if cache is None:
+            cache = {}
+            object.__setattr__(self, _SEARCH_CACHE, cache)
+        return cache
+
     def _search(self, backend: str) -> object:
         """The closest-point search structure of ``backend`` for this surface, built on first
         use and kept: libigl's AABB tree, or :class:`_ScipyClosest` (centroid KD-tree and
         triangle corners). The surface cannot change (frozen, read-only arrays), so a kept
         structure never goes stale."""
-        cache = self.__dict__.get(_SEARCH_CACHE)
-        if cache is None:
-            cache = {}
-            object.__setattr__(self, _SEARCH_CACHE, cache)
+        cache = self._kept()
         if backend not in cache:
             if backend == "libigl":
                 tree = _igl.AABB()
@@ -160,10 +166,7 @@ class TargetSurface:
     def _vertex_normals(self) -> np.ndarray:
         """Unit vertex normals (the given ``normals``, else :func:`vertex_normals`; signs
         arbitrary), computed on first use and kept with the search structures."""
-        cache = self.__dict__.get(_SEARCH_CACHE)
-        if cache is None:
-            cache = {}
-            object.__setattr__(self, _SEARCH_CACHE, cache)
+        cache = self._kept()
         if "vertex_normals" not in cache:
             cache["vertex_normals"] = (self.normals if self.normals is not None
                                        else vertex_normals(self.vertices, self.triangles))

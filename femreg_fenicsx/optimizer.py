@@ -1383,11 +1383,12 @@ def _converged(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, g: n
 def _normal_jacobians(rf: ReducedFunctional, x: np.ndarray) -> dict[str, np.ndarray]:
     """n nᵀ per owned moving vertex, n the unit vertex normal of the deformed moving surface
     at x: the Gauss–Newton model of a distance residual for the stopping rule's scales.
-    Not ``residual_jacobian``: at a vertex lying on its target — every force node after
-    the Dirichlet start, every vertex at a same-mesh optimum — d has no direction, and the
-    closest triangle's normal it falls back on is a tie between the triangles at that
-    target vertex or edge that the last bits of the solve decide, so the scales would
-    differ between runs and rank counts. Collective."""
+    Made so because the closest target triangle's normal, which ``residual_jacobian`` once
+    took, is a tie at a vertex lying on a target vertex or edge — every force node after
+    the Dirichlet start, every vertex at a same-mesh optimum — that the last bits of the
+    solve decided. ``residual_jacobian`` is tie-free now too (d/|d|, and on the target the
+    target's interpolated vertex normals); the scales keep the moving surface's normals,
+    which the documented iteration counts were measured with. Collective."""
     fp = rf.fp
     ev = rf.evaluate(x)
     out = {}

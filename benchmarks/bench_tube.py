@@ -24,8 +24,9 @@ Parts (``--parts``):
   ``profiled_nodal``), polynomial degree 4, Laplace–Beltrami k = 25: whether the scene
   determines E at all under each load, before any optimizer runs.
 * ``estimate``: recovered core E (true 100) from 200 and from 33.3, exact same-mesh targets,
-  and from 200 with σ = 1 % noise (denoised over 1.5 h, PN-smoothed 2 levels,
-  noise_fraction 0.1), per load and basis, with the result's trust warnings.
+  and from both with σ = 1 % noise (denoised over 1.5 h, PN-smoothed 2 levels,
+  noise_fraction 0.1), per load and basis, with the result's trust warnings; the two bases
+  also in ``mode="profiled"`` (variable projection).
 
 Writes ``<out>/tube_<env>.json``, ``.md`` and ``.png``.
 
@@ -75,6 +76,9 @@ TRUE_E = 100.0
 #: (bending traction, pinch pressure) of :func:`tube_forces` before scaling to LARGEST
 LOADS = {"bending": (1.0, 0.0), "pinch": (0.0, 1.0), "both": (1.0, PINCH_OVER_BENDING)}
 BASES = ("nodal", "polynomial d=4", "LB k=25")
+#: the estimate part's runs: the bases in the joint mode, and the two bases in the profiled
+#: (variable-projection) mode, whose force span S(E) B does not depend on the start
+ESTIMATORS = (*BASES, "polynomial d=4 profiled", "LB k=25 profiled")
 
 
 def say(*args: object) -> None:
@@ -167,13 +171,14 @@ def run_case(scene, md, load: str, basis: str, initial_E: float, noise: float, s
     fp = ForwardProblem(scene.with_E({"core": initial_E}), md, reuse="krylov")
     rf = ReducedFunctional(fp, targets)
     nf = 0.1 if noise > 0 else 0.0
+    mode = "profiled" if basis.endswith("profiled") else "joint"
     if basis == "nodal":
         opts = EstimateOptions(noise_fraction=nf, max_iterations=max_iterations)
     elif basis.startswith("polynomial"):
-        opts = EstimateOptions(force_basis="polynomial", force_degree=4, noise_fraction=nf,
-                               max_iterations=max_iterations)
+        opts = EstimateOptions(mode=mode, force_basis="polynomial", force_degree=4,
+                               noise_fraction=nf, max_iterations=max_iterations)
     else:
-        opts = EstimateOptions(force_basis="laplace-beltrami", force_modes=25,
+        opts = EstimateOptions(mode=mode, force_basis="laplace-beltrami", force_modes=25,
                                noise_fraction=nf, max_iterations=max_iterations)
     row: dict[str, Any] = {"load": load, "basis": basis, "initial_E": initial_E,
                            "noise": noise, "seed": seed}
@@ -234,14 +239,16 @@ def markdown(res: dict[str, Any]) -> str:
         for r in res["estimate"]:
             if "failed" in r:
                 table.append([r["load"], r["basis"], f"{r['initial_E']:g}", f"{r['noise']:g}",
-                              "failed", "", "", r["failed"][:60]])
+                              "failed", "", "", "", r["failed"][:60]])
                 continue
             warn = ", ".join(sorted({_warn_short(w) for w in r["warnings"]})) or "trusted"
             table.append([r["load"], r["basis"], f"{r['initial_E']:g}", f"{r['noise']:g}",
                           f"{100 * r['rel_error']:+.1f} %", f"{r['iterations']} ({r['reason']})",
-                          f"{100 * r['lnE_std']:.1f} %" if r.get("lnE_std") else "—", warn])
+                          f"{100 * r['lnE_std']:.1f} %" if r.get("lnE_std") else "—",
+                          f"{r['seconds']:.1f}", warn])
         lines.append(markdown_table(["load", "basis", "from E", "noise", "error",
-                                     "iterations", "reported std", "warnings"], table))
+                                     "iterations", "reported std", "seconds", "warnings"],
+                                    table))
         lines.append("")
     return "\n".join(lines) + "\n"
 
@@ -265,7 +272,7 @@ def plot(res: dict[str, Any], path: Path) -> None:
     ax.legend(fontsize=7)
     ax = axes[1]
     rows = [r for r in res.get("estimate", []) if "rel_error" in r]
-    for i, name in enumerate(BASES):
+    for i, name in enumerate(ESTIMATORS):
         rr = [r for r in rows if r["basis"] == name]
         ax.errorbar([j + 0.1 * i for j, _ in enumerate(rr)], [100 * r["rel_error"] for r in rr],
                     yerr=[100 * (r.get("lnE_std") or 0.0) for r in rr], fmt="o", color=f"C{i}",
@@ -320,12 +327,12 @@ def main(argv: list[str] | None = None) -> int:
         res["identify"] = part_identify(scene, md)
         write_json(Path(f"{stem}.json"), res, comm)
     if "estimate" in args.parts:
-        runs = [(200.0, 0.0), (TRUE_E / 3.0, 0.0), (200.0, NOISE)]
+        runs = [(200.0, 0.0), (TRUE_E / 3.0, 0.0), (200.0, NOISE), (TRUE_E / 3.0, NOISE)]
         if args.quick:
             runs = runs[:1]
         for load in LOADS:
             for E0, noise in runs:
-                for b in BASES:
+                for b in ESTIMATORS:
                     row = run_case(scene, md, load, b, E0, noise, 1, h, args.max_iterations)
                     res["estimate"].append(row)
                     say(f"  {load} {b} from {E0:g} noise {noise:g}: "

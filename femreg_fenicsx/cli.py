@@ -760,7 +760,10 @@ def _add_discretization_options(p: argparse.ArgumentParser) -> None:
 
 def _add_estimate_options(p: argparse.ArgumentParser) -> None:
     _add_discretization_options(p)
-    p.add_argument("--mode", default="joint", choices=["joint", "alternating"])
+    p.add_argument("--mode", default="joint", choices=["joint", "alternating", "profiled"],
+                   help="joint L-BFGS-B over E and forces (default), the alternation of E and "
+                        "F blocks, or profiled: E optimized with the forces of a force basis "
+                        "fitted at every E (variable projection; needs --force-basis)")
     p.add_argument("--stopping", default="scaled", choices=["scaled", "paper"])
     p.add_argument("--variables", default="scaled", choices=["scaled", "raw"],
                    help="optimizer variables of both modes: ln E and forces as force-node "

@@ -1395,6 +1395,14 @@ class DirichletToNeumann:
         self.solve(b, self._u)
         fp.check_residual(self.KD, self._u, b, "Dirichlet-to-Neumann solve")
 
+    def reaction(self) -> np.ndarray:
+        """D w for the w of the last :meth:`extension` (or :meth:`apply`): the reaction of
+        its held solve, no solve."""
+        if self._last_w is None:
+            raise SolverError("DirichletToNeumann.reaction: no held solve yet")
+        self.K0.mult(self._u, self._r)
+        return self.fp.reaction_forces(self._r)
+
     def extension(self, w: np.ndarray) -> PETSc.Vec:
         """E w: the displacement field that holds the force nodes at w with no other load
         (K(E₀) E w = B D w), a new vector; one solve. Collective."""

@@ -906,6 +906,13 @@ def residual_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
         return target.jacobian(P)
     P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
     C, I = closest_points(P, target)
+    return _distance_jacobian(P, C, I, target)
+
+
+def _distance_jacobian(P: np.ndarray, C: np.ndarray, I: np.ndarray, target: TargetSurface
+                       ) -> np.ndarray:
+    """:func:`residual_jacobian` of a triangle target from the closest points C on its
+    triangles I."""
     m = P - C
     dist = np.linalg.norm(m, axis=1)
     V = target.vertices
@@ -914,6 +921,66 @@ def residual_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
     if np.any(tiny):
         m[tiny] = _interpolated_normals(target, C[tiny], I[tiny])
     return m[:, :, None] * m[:, None, :]
+
+
+def closest_point_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
+    """∂d/∂P (n, 3, 3) of the distance *vectors* d = P − C(P), exactly where C is smooth:
+    n nᵀ where the closest point lies inside a triangle, I − t tᵀ on an edge of direction
+    t, I at a vertex (the point-to-plane, point-to-line and point-to-point models), for
+    triangle targets; :func:`residual_jacobian` for the others. Unlike that one (the
+    distance's gradient m mᵀ, rank one everywhere) it sees what moving along the target
+    costs near edges and vertices — every vertex of same-mesh targets sits on one at the
+    truth — so Gauss–Newton steps on it do not slide far along the target and back
+    (measured: a force-basis fit on the tube took 50 damped steps and was still 1e-5
+    relative off with m mᵀ). Where the closest point is on a boundary between two
+    regions the rounding picks one: for steps, not for reported curvatures."""
+    _check_target_type("closest_point_jacobian", target, _TARGET_TYPES)
+    if not isinstance(target, TargetSurface):
+        return residual_jacobian(P, target)
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    C, I = closest_points(P, target)
+    return _vector_jacobian(C, I, target)
+
+
+def _vector_jacobian(C: np.ndarray, I: np.ndarray, target: TargetSurface) -> np.ndarray:
+    """:func:`closest_point_jacobian` of a triangle target from the closest points C on its
+    triangles I."""
+    V, F = target.vertices, target.triangles[I]
+    A, B, D = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    M = np.stack([B - A, D - A], axis=2)
+    vw = np.linalg.solve(np.einsum("kia,kib->kab", M, M),
+                         np.einsum("kia,ki->ka", M, C - A)[:, :, None])[:, :, 0]
+    lam = np.c_[1.0 - vw.sum(axis=1), vw]
+    on = lam > 1e-7  # the triangle's vertices the closest point is not opposite to
+    k = on.sum(axis=1)
+    n = np.cross(B - A, D - A)
+    n /= np.linalg.norm(n, axis=1)[:, None]
+    out = np.broadcast_to(np.eye(3), (len(C), 3, 3)).copy()  # at a vertex
+    face = k == 3
+    out[face] = n[face, :, None] * n[face, None, :]
+    edge = k == 2
+    if np.any(edge):
+        corners = np.stack([A, B, D], axis=1)[edge]  # (e, 3, 3)
+        ends = np.argsort(~on[edge], axis=1, kind="stable")[:, :2]
+        rows = np.arange(len(ends))
+        t = corners[rows, ends[:, 1]] - corners[rows, ends[:, 0]]
+        t /= np.linalg.norm(t, axis=1)[:, None]
+        out[edge] -= t[:, :, None] * t[:, None, :]
+    return out
+
+
+def residuals_and_jacobian(P: np.ndarray, target: Target, *, vector: bool = False
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """(d, ∂d/∂P) at points P with one closest-point search: the distance vectors of
+    :func:`residuals` and :func:`closest_point_jacobian` (``vector``) or
+    :func:`residual_jacobian`."""
+    _check_target_type("residuals_and_jacobian", target, _TARGET_TYPES)
+    if not isinstance(target, TargetSurface):
+        return residuals(P, target)[0], residual_jacobian(P, target)
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    C, I = closest_points(P, target)
+    J = _vector_jacobian(C, I, target) if vector else _distance_jacobian(P, C, I, target)
+    return P - C, J
 
 
 def _interpolated_normals(target: TargetSurface, C: np.ndarray, I: np.ndarray) -> np.ndarray:

@@ -93,7 +93,7 @@ __all__ = ["EstimateOptions", "EstimationResult", "estimate", "initial_forces",
 
 log = logging.getLogger(__name__)
 
-MODES = ("joint", "alternating")
+MODES = ("joint", "alternating", "profiled")
 STOPPING = ("scaled", "paper")
 FORCE_BASES = ("nodal", "polynomial", "laplace-beltrami")
 
@@ -231,6 +231,10 @@ class EstimateOptions:
         if not is_integer(self.valley_steps) or self.valley_steps < 0:
             raise SceneError(f"valley_steps = {self.valley_steps!r}, expected an integer >= 0")
         self.valley_steps = int(self.valley_steps)
+        if self.mode == "profiled" and self.force_basis == "nodal":
+            raise SceneError("mode = 'profiled' needs a force basis (force_basis = "
+                             "'polynomial' or 'laplace-beltrami'): with nodal forces the inner "
+                             "fit would have one unknown per force dof")
         if not isinstance(self.two_trial, bool | np.bool_):
             raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
         self.two_trial = bool(self.two_trial)
@@ -1052,7 +1056,9 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         raise FemregError("estimate: give at most one of resume and overwrite")
     rec = _Recorder(out, comm, resume, overwrite=overwrite,
                     fingerprint=_fingerprint(rf, opts) if out is not None else None)
-    elog = _EvalLog(out, comm, resume)
+    # the profiled mode's outer points are functions of E alone: it resumes from the
+    # checkpoint's E and damping, with no evaluation log to replay
+    elog = _EvalLog(out if opts.mode != "profiled" else None, comm, resume)
     t_start = time.perf_counter()
     E_ref = rf.fp.scene.reference.E
     E_min = opts.E_min_ratio * E_ref
@@ -1070,7 +1076,13 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         x_start = np.asarray(st["x"], dtype=float)
         trials = json.loads(str(st["trials"]))
         counter["on_disk"] = counter["it"]
-        if elog.seek_trial(start_trial):  # exact: replay the trial from its start
+        if "profiled_mu" in st:  # the profiled mode's damping and inner-fit start
+            counter["profiled_mu"] = float(st["profiled_mu"])
+            counter["profiled_y"] = np.asarray(st["profiled_y"], dtype=float)
+        if opts.mode == "profiled":
+            log.info("resuming at iteration %d (trial %d): the profiled iteration goes on "
+                     "from the checkpoint's E", counter["it"], start_trial + 1)
+        elif elog.seek_trial(start_trial):  # exact: replay the trial from its start
             log.info("resuming at iteration %d (trial %d): replaying the trial from its start "
                      "with its %d recorded events", counter["it"], start_trial + 1,
                      len(elog.events) - elog.pos)
@@ -1102,7 +1114,9 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         else:
             E_init = None if trial == 0 else x[rf.E_slice]
             theta = None if trial == 0 else x[rf.theta_slice]
-            f0 = (initial_forces(rf, E_init, theta) if opts.initial_forces == "dirichlet"
+            # (the profiled mode fits the forces itself at every E)
+            f0 = (initial_forces(rf, E_init, theta)
+                  if opts.initial_forces == "dirichlet" and opts.mode != "profiled"
                   else np.zeros(rf.n_F))
             E0 = rf.initial_controls()[rf.E_slice] if E_init is None else E_init
             x = rf.join(E0, f0, theta=theta)
@@ -1437,7 +1451,8 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
     s_len = rf.rms(x_rest) or 1e-3 * _scene_length(rf)
     f = x[rf.F_slice]
     dtn = dtns = None
-    if scaled and rf.n_F and opts.force_variables == "displacement":
+    if (scaled and rf.n_F and opts.force_variables == "displacement"
+            and opts.mode != "profiled"):
         E_x, _ = rf.split(x)
         rf.fp.set_E(E_x)
         dtn = _RememberingDtN(rf.fp.dirichlet_to_neumann())
@@ -1530,12 +1545,21 @@ def _one_trial(rf: ReducedFunctional, opts: EstimateOptions, x: np.ndarray, tria
              "rms_error": rf.rms(xk),  # wall time of rank 0, the same on every rank:
              "wall_s": comm.bcast(counter["elapsed0"] + time.perf_counter() - t_start, root=0)}
         rec.add(r, xk, {"trial": trial, "elapsed": r["wall_s"],
-                        "trials": json.dumps(trials)})
+                        "trials": json.dumps(trials),
+                        **{k: counter[k] for k in ("profiled_mu", "profiled_y")
+                           if k in counter}})
         log.info("it %4d %s  phi %.6e  rms %.3e  |dE| %.2e  |dF| %.2e  E %s", r["iteration"],
                  block, phi, r["rms_error"], r["grad_E_norm"], r["grad_F_norm"],
                  ", ".join(f"{k}={v:.6g}" for k, v in E.items()))
         if on_iteration is not None:
             on_iteration(r)
+
+    if opts.mode == "profiled":  # variable projection (femreg_fenicsx.profiled)
+        from . import profiled
+        basis = (rf.polynomial_force_basis(opts.force_degree) if opts.force_basis == "polynomial"
+                 else rf.laplace_beltrami_force_basis(opts.force_modes))
+        first = not (rec.records and rec.records[-1]["trial"] == trial + 1)
+        return profiled.run(rf, opts, x, basis, E_min, counter, record, first)
 
     def run_block(block: str, x_base: np.ndarray, maxiter: int) -> tuple[np.ndarray, int, str]:
         s_E = None

@@ -1,0 +1,222 @@
+"""The profiled (variable-projection) mode: E optimized with the forces of a force basis
+fitted at every E, S(E) B a with the Dirichlet-to-Neumann map at the current E
+(femreg_fenicsx.profiled).
+
+What it must do: the distance vectors' Jacobian it steps on is their derivative; its
+profiled gradient is the derivative of the profiled misfit (a Taylor test through the
+inner fits); its force model does not depend on the start (the joint mode's S(E₀) B does);
+it recovers Table 1 cases in a few outer iterations; it resumes where it stopped; and it
+refuses what it cannot do."""
+
+import femreg_fenicsx  # noqa: F401, I001  (first: the PyPI wheel must initialise before petsc4py)
+
+from mpi4py import MPI
+
+import numpy as np
+import pytest
+
+from femreg_fenicsx import FemregError
+from femreg_fenicsx import mesh as meshmod
+from femreg_fenicsx import profiled
+from femreg_fenicsx.experiments import synthetic_targets
+from femreg_fenicsx.forward import ForwardProblem
+from femreg_fenicsx.misfit import (TargetSurface, closest_point_jacobian, closest_points,
+                                   residual_jacobian)
+from femreg_fenicsx.optimizer import EstimateOptions, estimate
+from femreg_fenicsx.reduced import ReducedFunctional
+
+H = 0.8
+
+
+@pytest.fixture(scope="module")
+def md(sphere_mesh):
+    return sphere_mesh(H)
+
+
+def _rf(md, true_E: float, initial_E: float) -> ReducedFunctional:
+    scene = meshmod.two_spheres_scene(E_inner=initial_E, mesh_size=H)
+    targets = synthetic_targets(scene, md, E_true={"inner": true_E}, inward=0.75)
+    return ReducedFunctional(ForwardProblem(scene, md), targets)
+
+
+# --- the distance vectors' Jacobian ----------------------------------------------------------
+
+def _octahedron() -> TargetSurface:
+    V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+    F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4],
+                  [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    return TargetSurface(name="octahedron", vertices=V, triangles=F)
+
+
+def test_closest_point_jacobian_is_the_derivative_of_the_distance_vectors():
+    """Off a face, an edge and a vertex of an octahedron (outside it, where the closest
+    point moves smoothly): ∂(P − C(P))/∂P by central differences is n nᵀ, I − t tᵀ and I.
+    The distance's gradient m mᵀ (residual_jacobian) has rank one at all three, so it
+    misses the edge's and the vertex's curvature the inner fit needs."""
+    T = _octahedron()
+    n = np.ones(3) / np.sqrt(3.0)
+    P = np.array([n / np.sqrt(3.0) + 0.2 * n,  # over the face (1,2,4)'s centroid
+                  [0.5, 0.5, 0.0] + 0.3 * np.array([1.0, 1.0, 0.0]) / np.sqrt(2.0),  # edge
+                  [1.3, 0.05, -0.04]])  # the vertex (1, 0, 0)
+    J = closest_point_jacobian(P, T)
+    eps = 1e-6
+    for k in range(3):
+        for i in range(3):
+            dp = np.zeros(3)
+            dp[i] = eps
+            Q = np.stack([P[k] + dp, P[k] - dp])
+            C, _ = closest_points(Q, T)
+            fd = ((Q[0] - C[0]) - (Q[1] - C[1])) / (2 * eps)
+            np.testing.assert_allclose(J[k][:, i], fd, atol=1e-6)
+    assert [int(np.linalg.matrix_rank(j, tol=1e-8)) for j in J] == [1, 2, 3]
+    assert [int(np.linalg.matrix_rank(j, tol=1e-8)) for j in residual_jacobian(P, T)] == [1, 1, 1]
+
+
+# --- the profiled problem --------------------------------------------------------------------
+
+def test_profiled_gradient_is_the_derivative_of_the_profiled_misfit(md):
+    """Φ_p(z) = min over the basis coefficients of Φ at ln E = z, the forces S(E) B a: its
+    derivative is the joint model's profiled gradient, the Schur-corrected ∂Φ/∂z (the
+    forces following E through the map at E). Central differences through the inner fits
+    (each warm-started from the same coefficients) agree to 1e-4, and the one-sided Taylor
+    remainder falls as h² (it would fall as h with a wrong gradient)."""
+    rf = _rf(md, 50.0, 70.0)
+    basis = rf.polynomial_force_basis(2)
+    prof = profiled._Profile(rf, basis, rf.initial_controls())
+    z0 = np.array([np.log(60.0)])
+    p0 = prof.at(z0)
+    prof.y_warm = prof.last_y
+    n = p0.n_z
+    Hff = np.linalg.pinv(p0.H[n:, n:], rcond=1e-12, hermitian=True)
+    g = float(p0.g[0] - p0.H[0, n:] @ Hff @ p0.g[n:])
+    h = 2e-3
+    fd = (prof.at(z0 + h).phi - prof.at(z0 - h).phi) / (2 * h)
+    assert fd == pytest.approx(g, rel=1e-4)
+    rem = [abs(prof.at(z0 + s).phi - p0.phi - s * g) for s in (4e-3, 2e-3, 1e-3)]
+    ratios = [rem[0] / rem[1], rem[1] / rem[2]]
+    assert all(3.0 < q < 5.0 for q in ratios), (rem, ratios)
+    rf.fp.destroy()
+
+
+@pytest.mark.parametrize("scene_name", ["two spheres (floating)", "layered box (fixed face)"])
+def test_p1_columns_are_the_responses_to_the_mapped_forces(md, box_scene, box_mesh, scene_name):
+    """For P1 a column is the map's held solve (one solve), which must equal K⁺ S b, the
+    response to the basis' forces (two solves, the route of other elements): on a floating
+    scene once its rigid part is projected off, on a fixed one as it is."""
+    if scene_name.startswith("two"):
+        rf = _rf(md, 100.0, 200.0)
+    else:
+        targets = synthetic_targets(box_scene, box_mesh, E_true={"top": 30.0}, pressure=1.0)
+        rf = ReducedFunctional(ForwardProblem(box_scene, box_mesh), targets)
+    assert rf.fp.disc.is_p1 and rf.fp.floating == scene_name.startswith("two")
+    prof = profiled._Profile(rf, rf.polynomial_force_basis(2), rf.initial_controls())
+    dtn = rf.fp.dirichlet_to_neumann()
+    SB, cols = prof._columns(dtn)
+    for k in (0, 7, SB.shape[1] - 1):
+        f = dtn.apply(prof.basis[:, k])
+        np.testing.assert_allclose(SB[:, k], f, rtol=0, atol=1e-12 * np.abs(f).max())
+        ref = prof._response_to_forces(f)
+        np.testing.assert_allclose(cols[k], ref, rtol=0, atol=1e-9 * np.abs(ref).max())
+    dtn.destroy()
+    rf.fp.destroy()
+
+
+def test_profiled_force_model_does_not_depend_on_the_start(md):
+    """The profiled misfit at one E is the same whichever E the run started from: the map
+    is made at the E being evaluated (the joint mode's basis spans S(E₀) B, the map at its
+    start: on the tube its profiled misfit has its minimum at core E 100 with E₀ = 200 and
+    at 82 with E₀ = 33.3)."""
+    values = []
+    for start in (30.0, 300.0):
+        rf = _rf(md, 100.0, start)
+        prof = profiled._Profile(rf, rf.polynomial_force_basis(2), rf.initial_controls())
+        values.append(prof.at(np.array([np.log(100.0)])).phi)
+        rf.fp.destroy()
+    assert values[0] == pytest.approx(values[1], rel=1e-10, abs=0)
+
+
+@pytest.mark.parametrize("case", [(50.0, 100.0), (450.0, 500.0)])
+def test_profiled_mode_recovers_table1_cases(md, case):
+    """Table 1's two end cases (same-mesh targets, polynomial basis of degree 4, which
+    contains the load): within 0.1 %, converged and trusted, in at most 10 outer
+    iterations (measured at h 0.5: 3–7 per case, all nine within 0.032 %; the joint mode
+    8–48, within 0.059 %)."""
+    rf = _rf(md, *case)
+    res = estimate(rf, EstimateOptions(mode="profiled", force_basis="polynomial"))
+    assert res.reason == "converged" and not res.warnings, (res.reason, res.warnings)
+    assert res.E["inner"] == pytest.approx(case[0], rel=1e-3)
+    assert res.iterations <= 10, res.iterations
+    assert res.lnE_std["inner"] > 0
+    # the controls it reports reproduce its misfit
+    assert rf(res.x) == pytest.approx(res.phi, rel=1e-9)
+    rf.fp.destroy()
+
+
+@pytest.mark.serial
+def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp):
+    """Killed after 2 outer iterations and resumed: the checkpoint holds E, the damping and
+    the inner fit's coefficients, so the run goes on as it would have: the same E to the
+    optimizer's tolerance (lnE_step_tol, 1e-5), the same iteration count within the last
+    step. Alone in a process the two runs agree bitwise; after other runs (this file's
+    order) they ended 7e-7 apart. A bitwise repetition of one profiled point (same z, same
+    start) is exact, so it is the rounding of array sums, which depends on where numpy's
+    buffers lie, that the inner fits amplify: which region of a target triangle a vertex's
+    closest point is in decides its Jacobian, and which local minimum the fit ends in."""
+    opts = EstimateOptions(mode="profiled", force_basis="polynomial")
+    rf = _rf(md, 100.0, 200.0)
+    full = estimate(rf, opts)
+    rf.fp.destroy()
+
+    def kill(r):
+        if r["iteration"] >= 2:
+            raise KeyboardInterrupt
+
+    d = shared_tmp / "run"
+    rf = _rf(md, 100.0, 200.0)
+    with pytest.raises(KeyboardInterrupt):
+        estimate(rf, opts, outdir=d, on_iteration=kill)
+    rf.fp.destroy()
+    rf = _rf(md, 100.0, 200.0)
+    res = estimate(rf, opts, outdir=d, resume=True)
+    rf.fp.destroy()
+    assert abs(res.iterations - full.iterations) <= 1, (res.iterations, full.iterations)
+    assert res.E["inner"] == pytest.approx(full.E["inner"], rel=1e-5, abs=0)
+
+
+def test_profiled_mode_refuses_nodal_forces():
+    with pytest.raises(FemregError, match=r"mode = 'profiled' needs a force basis"):
+        EstimateOptions(mode="profiled")
+
+
+def test_profiled_mode_refuses_a_scene_without_force_boundary(md):
+    rf = _rf(md, 100.0, 200.0)
+    with pytest.raises(FemregError, match=r"mode = 'profiled': the scene has no force"):
+        profiled.check_profiled(type("NoForces", (), {"n_F": 0, "fp": rf.fp,
+                                                      "n_E": 1, "n_theta": 0})(),
+                                "polynomial")
+    rf.fp.destroy()
+
+
+@pytest.mark.mpi
+def test_profiled_serial_equals_parallel(sphere_msh, md):
+    """Under COMM_WORLD (mpirun -n 2): the same E as a COMM_SELF run on the same .msh to
+    1e-5 — not the 1e-8 of the joint mode on exact targets. Measured on 0.5.2: 8.6e-7 and
+    1.8e-6 apart, in 5 and 5 or 4 and 4 iterations. The inner fits are local (the
+    closest-point misfit has several minima in the force coefficients, and which region of
+    a target triangle a vertex's closest point is in decides its Jacobian), so rounding
+    moves the fitted forces, and E with them, by more than the outer tolerance would."""
+    opts = EstimateOptions(mode="profiled", force_basis="polynomial")
+
+    def run(meshdata):
+        rf = _rf(meshdata, 100.0, 200.0)
+        res = estimate(rf, opts)
+        rf.fp.destroy()
+        return res.E["inner"], res.iterations, res.reason
+
+    par = run(md)
+    comm = MPI.COMM_WORLD
+    ser = run(meshmod.load(sphere_msh(H), MPI.COMM_SELF)) if comm.rank == 0 else None
+    ser = comm.bcast(ser, root=0)
+    assert par[2] == ser[2] == "converged"
+    assert abs(par[1] - ser[1]) <= 1, (par, ser)
+    assert par[0] == pytest.approx(ser[0], rel=1e-5, abs=0), (par, ser)

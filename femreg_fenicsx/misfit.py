@@ -27,6 +27,7 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -79,6 +80,11 @@ class TargetSurface:
             more than two triangles is refused either way.
         normals: Optional (n, 3) unit vertex normals (e.g. from :meth:`denoised`'s fits),
             used by :meth:`smoothed` instead of normals estimated from the triangles.
+        noise: The standard deviation of the noise along the normal that the vertices
+            carried before :meth:`denoised` (estimated from its quadric fits' residuals),
+            or None. An estimate uses it as the noise level of its standard deviations when
+            none is given: the final residuals of denoised targets are what denoising left,
+            correlated over the fit radius, far below the data's accuracy.
 
     The arrays are read-only copies: a surface does not change after construction, so its
     closest-point search structure (libigl's AABB tree or the scipy fallback's KD-tree) is
@@ -91,6 +97,7 @@ class TargetSurface:
     source: str = "array"
     closed: bool = True
     normals: np.ndarray | None = None
+    noise: float | None = None
 
     def __post_init__(self) -> None:
         V = _frozen_copy(self.vertices, np.float64)
@@ -198,7 +205,8 @@ class TargetSurface:
             return self
         V, F = pn_refine(self.vertices, self.triangles, levels, normals=self.normals)
         return TargetSurface(name=self.name, vertices=V, triangles=F, closed=self.closed,
-                             source=f"{self.source}, PN-smoothed x{4**levels}")
+                             source=f"{self.source}, PN-smoothed x{4**levels}",
+                             noise=self.noise)
 
     def denoised(self, radius: float, passes: int = 2) -> TargetSurface:
         """This surface with each vertex projected onto a local quadric fitted to its
@@ -209,10 +217,10 @@ class TargetSurface:
         about 0.14 radius⁴/(8R³))."""
         if radius <= 0:
             return self
-        V, N = jet_denoise(self.vertices, self.triangles, radius, passes=passes,
-                           return_normals=True)
+        V, N, noise = jet_denoise(self.vertices, self.triangles, radius, passes=passes,
+                                  return_normals=True, return_noise=True)
         return TargetSurface(name=self.name, vertices=V, triangles=self.triangles,
-                             closed=self.closed, normals=N,
+                             closed=self.closed, normals=N, noise=noise,
                              source=f"{self.source}, denoised (radius {radius:g})")
 
     def write(self, path: Path | str) -> None:
@@ -254,7 +262,7 @@ def _check_closed(F: np.ndarray) -> None:
 
 
 def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
-                return_normals: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                return_normals: bool = False, return_noise: bool = False) -> Any:
     """Denoise a triangle surface by local quadric ("jet", as CGAL's ``jet_smooth_point_set``)
     fitting: each vertex moves along its normal onto the height field
     z = a + b·x + c·y + d·x² + e·xy + f·y², least-squares fitted in the vertex's tangent frame
@@ -271,7 +279,11 @@ def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
     neighbours used; pick ``radius`` at least the estimation mesh's size, so that every target
     vertex enters the fit near some moving vertex. ``passes`` > 1 refits in the frame of the
     previous fit's normals and tangential positions. Returns the new vertices (and the
-    fitted unit normals, with ``return_normals``).
+    fitted unit normals, with ``return_normals``; and with ``return_noise`` the noise's
+    standard deviation along the normal estimated from the first pass's residuals: per
+    vertex Σ w r² of its neighbours' heights off the fitted quadric over its expectation
+    per unit variance, Σ w − tr((AᵀWA)⁻¹ AᵀW²A) (the weighted fit's residual degrees of
+    freedom); the mean over the vertices, square-rooted).
     """
     import scipy.sparse as sp  # noqa: PLC0415
 
@@ -311,6 +323,7 @@ def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
     N = vertex_normals(V, F)
     D = V[idx] - V[:, None, :]  # (n, width, 3): neighbours relative to the vertex
     out = V
+    noise = None
     for _ in range(max(1, int(passes))):
         helper = np.where(np.abs(N[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
         t1 = np.cross(N, helper)
@@ -328,10 +341,18 @@ def jet_denoise(V: np.ndarray, F: np.ndarray, radius: float, passes: int = 2, *,
         AtA = np.einsum("nk,nki,nkj->nij", w, A, A)
         Atz = np.einsum("nk,nki,nk->ni", w, A, z)
         coef = np.linalg.solve(AtA, Atz[..., None])[..., 0]
+        if noise is None:  # the first pass: the raw heights against the raw normals
+            res = z - np.einsum("nki,ni->nk", A, coef)
+            # E[Σ w r²] = σ² (Σ w − tr((AᵀWA)⁻¹ AᵀW²A)) for independent heights of variance σ²
+            AtW2A = np.einsum("nk,nki,nkj->nij", w * w, A, A)
+            dof = w.sum(axis=1) - np.trace(np.linalg.solve(AtA, AtW2A), axis1=1, axis2=2)
+            var = np.sum(w * res * res, axis=1) / np.maximum(dof, 1e-12)
+            noise = float(np.sqrt(np.mean(var)))
         out = V + coef[:, [0]] * N
         N = N - s * (coef[:, [1]] * t1 + coef[:, [2]] * t2)
         N /= np.linalg.norm(N, axis=1)[:, None]
-    return (out, N) if return_normals else out
+    return (out, *((N,) if return_normals else ()), *((noise,) if return_noise else ())) \
+        if (return_normals or return_noise) else out
 
 
 def pn_refine(V: np.ndarray, F: np.ndarray, levels: int = 2,

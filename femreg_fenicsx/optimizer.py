@@ -1138,7 +1138,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     lnE_std = parameter_std = correlations = E_ratio_std = sigma = None
     no_sigma = []
     if prof is not None:
-        sigma = _result_sigma(prof, ev, opts)
+        sigma = _result_sigma(prof, ev, opts, rf)
         if sigma is None:
             no_sigma.append(f"no standard deviations: {prof.n_parameters} fitted parameters "
                             f"against {ev.n_vertices} residuals leave no noise estimate (give "
@@ -1169,7 +1169,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         lnE_std=lnE_std, E_ratio_std=E_ratio_std, noise_level=sigma,
         noise_source=None if sigma is None else (
             (opts.noise_label or "given") if opts.noise is not None else
-            "final RMS" if prof is not None and prof.nodal else "estimated"),
+            "final RMS" if prof is not None and prof.nodal else
+            "denoising fits" if denoising_noise(rf) is not None else "estimated"),
         warnings=warnings, parameters=rf.parameters_of(x),
         parameter_std=parameter_std, correlations=correlations,
         timings={"total_s": counter["elapsed0"] + time.perf_counter() - t_start,
@@ -1241,12 +1242,35 @@ def _in_valley(step: np.ndarray, std: np.ndarray, tol: float) -> np.ndarray:
     return np.abs(step) > np.maximum(100.0 * tol, 0.1 * np.asarray(std))
 
 
-def _result_sigma(prof: ProfiledLnE, ev: Any, opts: EstimateOptions) -> float | None:
+def denoising_noise(rf: ReducedFunctional) -> float | None:
+    """The noise level the denoising fits of the targets estimated (each
+    :attr:`TargetSurface.noise`), the RMS over the moving vertices, when every moving
+    surface's target carries one; else None. Not collective (the targets are the same on
+    every rank)."""
+    levels, counts = [], []
+    for name, nodes in rf.fp.surfaces.items():
+        level = getattr(rf.targets[name], "noise", None)
+        if level is None:
+            return None
+        levels.append(float(level))
+        counts.append(nodes.size)
+    if not levels:
+        return None
+    return float(np.sqrt(np.average(np.square(levels), weights=counts)))
+
+
+def _result_sigma(prof: ProfiledLnE, ev: Any, opts: EstimateOptions,
+                  rf: ReducedFunctional | None = None) -> float | None:
     """The residual standard deviation a result's standard deviations use at the evaluation
-    ``ev``: the nodal model's own, the given noise level, or the residuals' estimate; None
-    where the residuals are too few for one (a force basis without ``opts.noise``)."""
+    ``ev``: the nodal model's own, the given noise level, the denoising fits' estimate of
+    the targets' noise (:func:`denoising_noise`), or the residuals' estimate; None where the
+    residuals are too few for one (a force basis without ``opts.noise``)."""
     if prof.nodal:
         return prof.sigma
+    if opts.noise is None and rf is not None:
+        fits = denoising_noise(rf)
+        if fits is not None:
+            return fits
     if opts.noise is not None or ev.n_vertices > prof.n_parameters:
         return prof.noise_level(ev.phi, ev.n_vertices, opts.noise)
     return None
@@ -1266,7 +1290,7 @@ def _valley_point(rf: ReducedFunctional, x: np.ndarray, prof: ProfiledLnE | None
     the closest-point residual's curvature makes Φ rise along it (measured on Table 1's
     case 400 from zero forces: Φ 2.6e-5 → 7.9e-4 at the full step, 5.7e-5 at a quarter).
     Collective."""
-    sigma = None if prof is None else _result_sigma(prof, rf.evaluate(x), opts)
+    sigma = None if prof is None else _result_sigma(prof, rf.evaluate(x), opts, rf)
     if sigma is None or not np.any(_in_valley(prof.step, prof.std(sigma), opts.lnE_step_tol)):
         return x.copy()
     alpha = min(1.0, 0.5 / float(np.max(np.abs(prof.step))))

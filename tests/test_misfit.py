@@ -595,6 +595,33 @@ def test_jet_denoise_reduces_noise_without_shrinking():
         assert "denoised" in den.source
 
 
+@pytest.mark.parametrize("sigma, rel", [(0.0125, 0.1), (0.0375, 0.1), (0.1, 0.25)])
+def test_denoising_estimates_the_noise_it_removes(sigma, rel):
+    """The quadric fits' residuals estimate the noise along the normal (their weighted
+    residual degrees of freedom Σ w − tr((AᵀWA)⁻¹AᵀW²A) in the denominator): within 10 %
+    on a noisy sphere of radius 3 and on an ellipsoid (semi-axes 3, 2, 1.5), over radii
+    of 1.5 and 2.5 mean edges (0.23), for noise up to 1 % of the radius; at 3.3 % (0.44
+    edges) up to 25 % high (measured 1.155× on the sphere, 1.22× on the ellipsoid at 2.5
+    edges: the noisy normals tilt the fit
+    frames), high and not low; on a clean sphere below 2e-4 (the quadric's own misfit).
+    The plain count of weights n_eff = (Σw)²/Σw² for that denominator made it 1.4× too
+    large on Table 1's targets. The estimate is kept by smoothed()."""
+    t = sphere_target("s", 3.0, subdivisions=4)
+    h = float(np.linalg.norm(t.vertices[t.triangles[:, 0]] - t.vertices[t.triangles[:, 1]],
+                             axis=1).mean())
+    for shape in ((1.0, 1.0, 1.0), (1.0, 2.0 / 3.0, 0.5)):
+        V0 = t.vertices * np.array(shape)
+        N = vertex_normals(V0, t.triangles)
+        eps = np.random.default_rng(4).normal(scale=sigma, size=(len(V0), 1))
+        for radius in (1.5 * h, 2.5 * h):
+            den = TargetSurface("s", V0 + eps * N, t.triangles).denoised(radius)
+            assert den.noise == pytest.approx(sigma, rel=rel), (shape, radius, den.noise)
+            assert den.noise > 0.95 * sigma, (shape, radius, den.noise)
+            assert den.smoothed(1).noise == den.noise
+    assert TargetSurface("s", t.vertices, t.triangles).denoised(1.5 * h).noise < 2e-4
+    assert TargetSurface("s", t.vertices, t.triangles).noise is None
+
+
 def test_jet_denoise_bad_radius():
     t = sphere_target("s", 3.0, subdivisions=3)
     # radius 0: the surface unchanged (the same vertices, no normals fitted); a positive

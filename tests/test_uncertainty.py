@@ -50,6 +50,24 @@ def test_residual_noise_estimate():
         residual_noise_estimate(float("nan"), 10, 2)
 
 
+def test_denoised_targets_report_the_fits_noise_level():
+    """On denoised targets the result's standard deviations use the noise level the
+    denoising fits estimated (noise_source "denoising fits"), not the final residuals,
+    which are what denoising left (correlated over the fit radius): Table 1's case 300,
+    σ = 1 % of the outer radius. The level is σ within 10 % (the residuals' estimate is
+    0.4×); measured over 16 seeds at this case, the reported std is 0.95× the observed
+    scatter of ln E (0.0719 against 0.0760 ± 0.014), the residual-based one 0.40×."""
+    md = meshmod.two_spheres(MPI.COMM_WORLD, mesh_size=H)
+    opts = EstimateOptions(force_basis="polynomial", force_degree=4, noise_fraction=0.1)
+    rec, res, rf = table1_case(md, true_E=300.0, initial_E=400.0, mesh_size=H, options=opts,
+                               noise=SIGMA, seed=2, denoise=1.2, smooth=2)
+    assert res.noise_source == "denoising fits"
+    assert res.noise_level == pytest.approx(SIGMA, rel=0.1)
+    n = sum(nodes.size for nodes in rf.fp.surfaces.values())
+    assert math.sqrt(2 * res.phi / (n - 73)) < 0.6 * res.noise_level  # what it would have used
+    rf.fp.destroy()
+
+
 @pytest.mark.slow
 def test_reported_std_matches_scatter():
     """Over 12 noise draws at E = 300 the standard deviation for the given σ is within 40 %

@@ -273,7 +273,7 @@ def _options(args: argparse.Namespace) -> Any:
                            force_basis=args.force_basis, force_degree=args.force_degree,
                            force_modes=args.force_modes, noise=args.noise_level,
                            noise_fraction=_noise_fraction(args),
-                           valley_steps=args.valley_steps)
+                           valley_steps=args.valley_steps, check_start=args.check_start)
 
 
 def _noise_fraction(args: argparse.Namespace) -> float:
@@ -778,6 +778,11 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                         "displacements (default with nodal forces; the forces follow E "
                         "through the Dirichlet-to-Neumann map) or the forces (the paper's; "
                         "default with a --force-basis)")
+    p.add_argument("--check-start", action=argparse.BooleanOptionalAction, default=None,
+                   help="run again from the first start reflected about the answer in ln E, "
+                        "report the lower misfit and warn if the two answers differ by more "
+                        "than a standard deviation while fitting about equally well "
+                        "(default: on with --mode profiled, off otherwise)")
     p.add_argument("--valley-steps", type=int, default=3, metavar="N",
                    help="after convergence, at most N steps along a valley where E and the "
                         "forces trade off, where the profiled Gauss-Newton model says E would "

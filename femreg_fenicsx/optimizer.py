@@ -159,6 +159,12 @@ class EstimateOptions:
     #: Measured on Table 1 at mesh size 0.6 from zero initial forces: worst error −0.176 %
     #: → −0.055 %, 19 → 28 iterations on the case that took it
     valley_steps: int = 3
+    #: run again from a second start on the other side of the answer (the first run's E
+    #: mirrored about its answer in ln E, at least a factor 2 away), report the lower Φ,
+    #: and warn when the two ended more than a standard deviation apart (several minima of
+    #: the misfit in E, or a valley the stopping rule called converged). None (default):
+    #: on in the profiled mode, whose runs take a handful of iterations, off otherwise
+    check_start: bool | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -235,6 +241,11 @@ class EstimateOptions:
             raise SceneError("mode = 'profiled' needs a force basis (force_basis = "
                              "'polynomial' or 'laplace-beltrami'): with nodal forces the inner "
                              "fit would have one unknown per force dof")
+        if self.check_start is None:
+            self.check_start = self.mode == "profiled"
+        if not isinstance(self.check_start, bool | np.bool_):
+            raise SceneError(f"check_start = {self.check_start!r}, expected True, False or None")
+        self.check_start = bool(self.check_start)
         if not isinstance(self.two_trial, bool | np.bool_):
             raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
         self.two_trial = bool(self.two_trial)
@@ -1063,6 +1074,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     E_ref = rf.fp.scene.reference.E
     E_min = opts.E_min_ratio * E_ref
     n_trials = 2 if opts.two_trial else 1
+    n_runs = n_trials + int(opts.check_start)  # the start check: one more trial
     trials: list[dict[str, Any]] = []
     counter = {"it": 0, "elapsed0": 0.0}
 
@@ -1094,7 +1106,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     x = None
     reason = "not started"
     prof = None
-    for trial in range(start_trial, n_trials):
+    main: dict[str, Any] = {}  # the last trial before the start check: x, reason, model
+    for trial in range(start_trial, n_runs):
         t_trial = time.perf_counter()
         ev = elog.peek("trial")
         if ev is not None and ev["trial"] != trial:
@@ -1111,6 +1124,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
             if x.shape != (rf.size,):
                 raise SceneError(f"estimate: x0 has shape {x.shape}, expected ({rf.size},) "
                                  f"(layout: {rf.layout(with_node_ids=False)})")
+        elif trial == n_trials:  # the start check, from the other side of the answer
+            x = _mirrored_start(rf, trials, E_min)
         else:
             E_init = None if trial == 0 else x[rf.E_slice]
             theta = None if trial == 0 else x[rf.theta_slice]
@@ -1123,15 +1138,30 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         if ev is None:
             elog.put("trial", {"x": x}, trial=trial, it0=counter["it"])
         it_trial0 = counter["it"]
-        x, reason, prof = _one_trial(rf, opts, x, trial, rec, counter, t_start, E_min, trials,
-                                     on_iteration, elog)
-        trials.append({"trial": trial + 1, "E": _E_dict(rf, x), "iterations":
+        start_E = _E_dict(rf, x)
+        if trial == n_trials:  # the check has its own iteration budget
+            run_opts = dataclasses.replace(opts, max_iterations=counter["it"] + opts.max_iterations)
+        else:
+            run_opts = opts
+        x, reason, prof = _one_trial(rf, run_opts, x, trial, rec, counter, t_start, E_min,
+                                     trials, on_iteration, elog)
+        if trial == n_trials - 1:
+            main = {"x": x, "reason": reason, "prof": prof}
+        trials.append({"trial": trial + 1, "start_E": start_E, "phi": rf(x),
+                       **({"x": x.tolist()} if opts.check_start and trial == n_trials - 1
+                          else {}),
+                       **({"start_check": True} if trial == n_trials else {}),
+                       "E": _E_dict(rf, x), "iterations":
                        counter["it"] - it_trial0, "reason": reason,
                        # the steps tried (each a "valley" record; one Φ did not reward
                        # is followed by a "valley undone" record)
                        "valley_steps": sum(1 for r in rec.records if r["trial"] == trial + 1
                                            and r["block"] == "valley"),
                        "seconds": time.perf_counter() - t_trial})
+    start_spread = None
+    if opts.check_start and len(trials) == n_runs:
+        x, reason, prof, start_spread = _checked(rf, opts, trials[n_trials - 1],
+                                                 trials[n_trials], main, x, reason, prof)
     ev = rf.evaluate(x)
     E_all, _ = rf.split(x)
     E = {s.name: float(e) for s, e in zip(rf.fp.scene.subdomains, E_all)}
@@ -1161,6 +1191,8 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     warnings += no_sigma
     if prof is not None and lnE_std is not None:
         warnings += valley_warnings(rf, prof, lnE_std, opts.lnE_step_tol)
+    if start_spread is not None:
+        warnings += start_warnings(rf, start_spread, lnE_std, opts.lnE_step_tol, sigma)
     for w in warnings:
         log.warning("not trustworthy: %s", w)
     return EstimationResult(
@@ -1177,7 +1209,86 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                  **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,
                  "uncertainty_s": float(counter.get("uncertainty_s", 0.0)),
                  "adjoint_solves": rf.n_adjoint},
-        trials=trials)
+        trials=[{k: v for k, v in t.items() if k != "x"} for t in trials])
+
+
+def _mirrored_start(rf: ReducedFunctional, trials: list[dict[str, Any]], E_min: float
+                    ) -> np.ndarray:
+    """The start check's start: each free E of the last trial's answer E₁, reflected about
+    it in ln E from that trial's first start E₀ — E₁²/E₀, at least a factor 2 from E₁ (on
+    the side away from E₀; above E₁ if E₀ was E₁) and not below E_min — with zero forces
+    and the answer's parameter controls (the forces: fitted by the profiled mode itself;
+    the other modes start from zero forces). Not collective."""
+    first, last = trials[0], trials[-1]
+    E = []
+    for name in rf.E_names:
+        e1, e0 = float(last["E"][name]), float(first["start_E"][name])
+        d = math.log(e1 / e0)
+        step = max(abs(d), math.log(2.0)) * (1.0 if d >= 0 else -1.0)
+        E.append(max(e1 * math.exp(step), E_min))
+    x_last = np.asarray(last["x"], dtype=float)
+    return rf.join(np.array(E), np.zeros(rf.n_F), theta=x_last[rf.theta_slice])
+
+
+def _checked(rf: ReducedFunctional, opts: EstimateOptions, first: dict[str, Any],
+             check: dict[str, Any], main: dict[str, Any], x: np.ndarray, reason: str,
+             prof: ProfiledLnE | None
+             ) -> tuple[np.ndarray, str, ProfiledLnE | None, dict[str, Any]]:
+    """The answer of the run and its start check with the lower Φ (x, its stop reason and
+    model), and what the two were (their starts, E and Φ) for :func:`start_warnings`.
+    ``main`` holds the first's x, reason and model when this process ran it (else, after a
+    resume into the check, its model is made anew). Collective."""
+    spread = {"runs": [{k: r[k] for k in ("start_E", "E", "phi")} for r in (first, check)]}
+    if check["phi"] <= first["phi"]:
+        spread["reported"] = 2
+        return x, reason, prof, spread
+    spread["reported"] = 1
+    x1 = np.asarray(first["x"], dtype=float)
+    if main and np.array_equal(main["x"], x1):
+        return main["x"], main["reason"], main["prof"], spread
+    from . import profiled  # a resume into the check: the first's model made anew
+    basis = (rf.polynomial_force_basis(opts.force_degree) if opts.force_basis == "polynomial"
+             else rf.laplace_beltrami_force_basis(opts.force_modes))
+    return x1, first["reason"], profiled.model_at(rf, opts, x1, basis), spread
+
+
+#: the start check's other answer is ruled out when it fits worse by this much:
+#: 2 (Φ_other − Φ) / σ² above it (a likelihood ratio of about 95 % for one parameter)
+START_LIKELIHOOD_RATIO = 4.0
+
+
+def start_warnings(rf: ReducedFunctional, spread: dict[str, Any],
+                   lnE_std: dict[str, float] | None, tol: float,
+                   sigma: float | None = None) -> list[str]:
+    """An E that two starts left more than a standard deviation (and 100 ``tol``) apart,
+    both fitting the targets about as well: 2 ΔΦ / σ² below
+    :data:`START_LIKELIHOOD_RATIO` for the noise level σ (no σ: any ΔΦ). Then the misfit
+    has several minima in E that the data do not tell apart, or the stopping rule called a
+    valley converged. An answer that fits decisively worse is a minimum the other start
+    escaped (logged, not a warning: measured on Table 1's case 150 in the profiled mode,
+    from 75: E 138.4 at Φ 2.2e-3 against 149.98 at 4.5e-10). Not collective."""
+    (a, b) = spread["runs"]
+    dphi = abs(a["phi"] - b["phi"])
+    if sigma is not None and sigma > 0 and 2.0 * dphi / sigma**2 > START_LIKELIHOOD_RATIO:
+        worse = a if a["phi"] > b["phi"] else b
+        log.info("start check: the run from %s ended at E %s with phi %.6e, worse by "
+                 "2 dphi / sigma^2 = %.3g: ruled out", worse["start_E"], worse["E"],
+                 worse["phi"], 2.0 * dphi / sigma**2)
+        return []
+    out = []
+    for name in rf.E_names:
+        d = abs(math.log(a["E"][name] / b["E"][name]))
+        std = (lnE_std or {}).get(name, 0.0)
+        if d > max(std, 100.0 * tol):
+            out.append(
+                f"E[{name}] depends on the start: from {a['start_E'][name]:.4g} it ended at "
+                f"{a['E'][name]:.6g} (phi {a['phi']:.6e}), from {b['start_E'][name]:.4g} at "
+                f"{b['E'][name]:.6g} (phi {b['phi']:.6e}), "
+                + (f"{d / std:.2g} standard deviations apart" if std > 0 else
+                   f"{100 * d:.2g} % apart")
+                + f": the misfit has several minima in E, or a flat valley (the lower phi, "
+                f"run {spread['reported']}, is reported)")
+    return out
 
 
 #: L-BFGS-B iterations of the force fit after a valley step (:func:`_valley_point`)
@@ -1185,6 +1296,10 @@ VALLEY_FIT_ITERATIONS = 20
 
 #: a relative standard deviation of E above this calls E practically unidentifiable
 UNIDENTIFIABLE_STD = 0.5
+#: an E below this many times its lower bound (E_min_ratio × E_ref) was run down to the
+#: bound, not determined (measured on the curved tube under bending, LB 25, noisy, from
+#: 33.3: E 1.55e-5 against the bound 1e-5, reported trusted with a std of 1.5e-7)
+NEAR_BOUND = 10.0
 #: E / E_ref beyond this (or below its inverse) is not a material the data determined
 E_RATIO_LIMIT = 1e6
 #: two material controls correlated beyond this (forces profiled out): only a combination
@@ -1197,7 +1312,8 @@ def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float
                    parameter_bounds: dict[str, tuple[float | None, float | None]] | None = None,
                    correlations: dict[str, float] | None = None) -> list[str]:
     """Why an estimate at ``x`` is not to be trusted, each with the number that shows it:
-    it did not converge; an E sits at its lower bound or beyond ``E_RATIO_LIMIT`` from the
+    it did not converge; an E sits at (or within ``NEAR_BOUND`` of) its lower bound or
+    beyond ``E_RATIO_LIMIT`` from the
     reference; the final RMS surface distance exceeds the moving surfaces' mean edge length
     (the targets were not reached: wrong units, a wrong or swapped target, a load the
     forces cannot produce); an E has a relative standard deviation above
@@ -1212,6 +1328,10 @@ def trust_warnings(rf: ReducedFunctional, x: np.ndarray, reason: str, rms: float
         if e <= E_min * (1 + 1e-6):
             out.append(f"E[{name}] = {e:.6g} is at its lower bound ({E_min:.3g} = "
                        f"E_min_ratio × E_ref)")
+        elif e <= NEAR_BOUND * E_min:
+            out.append(f"E[{name}] = {e:.6g} is within a factor {NEAR_BOUND:g} of its lower "
+                       f"bound ({E_min:.3g} = E_min_ratio × E_ref): the optimizer ran it down "
+                       "to where the bound stops it, the data did not determine it")
         elif not (1 / E_RATIO_LIMIT < e / E_ref < E_RATIO_LIMIT):
             out.append(f"E[{name}] / E_ref = {e / E_ref:.3g} is beyond {E_RATIO_LIMIT:g}: "
                        "the data do not determine it")

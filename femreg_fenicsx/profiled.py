@@ -11,17 +11,21 @@ E — the runs' start dependence, −3 % against −16 %, was the model's.)
 
 For fixed E the displacement is linear in the coefficients a (and the floating scenes'
 rigid coefficients c): u = Σ_k a_k K⁺ S b_k + Σ_l c_l R_l. So each outer point costs two
-factorizations (the map's constrained K and K), 2m re-solves for the m columns and two
-per outer variable for their derivatives; the inner fit, min over (a, c) of the
-closest-point misfit, is a Gauss–Newton iteration on the columns' vertex values with no
-solve at all (Levenberg–Marquardt, warm-started at the last accepted point's
-coefficients). The outer problem over z = [ln E (free subdomains), θ / θ₀] has a handful of
-unknowns and its exact Gauss–Newton model with the forces profiled out (the Schur
-complement of the joint model, whose z part is the profiled gradient): a
+factorizations (the map's constrained K and K), one re-solve per column for P1 (the map's
+held solve is K⁻¹ S b_k itself), two for other elements, and two per outer variable for
+its derivative; the inner fit, min over (a, c) of the closest-point misfit, runs on the
+columns' vertex values with no solve at all (Levenberg–Marquardt on the distance vectors'
+own Jacobian, warm-started at the last accepted point's coefficients). The outer problem
+over z = [ln E (free subdomains), θ / θ₀] has a handful of unknowns and the exact
+Gauss–Newton model of the joint problem, whose Schur complement profiles the forces out: a
 Levenberg–Marquardt iteration, each accepted point one iteration of the history. It stops
-when the undamped profiled step is below ``lnE_step_tol`` in every outer variable.
+when the undamped profiled step is below ``lnE_step_tol`` in every outer variable, after
+taking that last step.
 
-Linear laws only (a hyperelastic displacement is not linear in the forces).
+Linear laws only (a hyperelastic displacement is not linear in the forces). The inner fit
+is local: the closest-point misfit has several minima in the coefficients (see
+:meth:`_Profile._fit`), so runs that differ in rounding (1 and 2 ranks) end about 1e-6
+apart in E, not at the joint mode's 1e-8.
 """
 
 from __future__ import annotations
@@ -44,10 +48,17 @@ log = logging.getLogger(__name__)
 
 #: largest step of ln E (and θ / θ₀) per outer iteration: a factor e^0.5 ≈ 1.65
 MAX_STEP = 0.5
-#: Gauss–Newton iterations of the inner force fit at one E (each without a solve)
+#: Levenberg–Marquardt iterations of the inner force fit at one E (each without a solve)
 INNER_ITERATIONS = 100
 #: the inner fit stops when Φ falls by less than this fraction in an iteration
 INNER_RTOL = 1e-13
+#: start each inner fit at the last accepted point's coefficients (else at zero: measured
+#: on the tube's pinch, polynomial basis, h 0.4, 5–10× slower, 24 outer iterations against
+#: 7, and better fits on exact targets, Φ 1.661e-4 against 1.744e-4 and 1.767e-4)
+WARM_START = True
+#: at convergence, refit from zero coefficients and go on from there if it fits better, at
+#: most this many times (the warm starts can carry a local minimum of the fit along)
+MAX_RESTARTS = 3
 #: rejected outer steps in a row before the run gives up ("no descent direction")
 MAX_REJECTIONS = 12
 
@@ -175,22 +186,32 @@ class _Profile:
         halved steps and still 1e-5 relative off. The fit is a local one: the closest-point
         misfit has several minima in y (measured on the tube at E 100 from y = 0: Φ 2.2262e-4
         with this Jacobian, 2.2080e-4 with m mᵀ), so the profiled Φ depends on the path
-        that led to z. Returns (y, Φ, residuals, Jacobians, iterations). Collective."""
-        comm = self.rf.fp.comm
+        that led to z. Starting with 20 or 50 m mᵀ iterations and finishing on this Jacobian
+        was tried: on the tube's pinch and combined loads from E 200 and 33.3 the starts
+        still ended 0.3–1.0 % apart (0.4–1.0 % without). Returns (y, Φ, residuals,
+        Jacobians, iterations). Collective."""
         y = np.zeros(U.shape[2]) if y0 is None else y0.copy()
-        phi, r, M = self._residuals(U @ y)
+        return self._lm(U, y, True, INNER_ITERATIONS, INNER_RTOL)
+
+    def _lm(self, U: np.ndarray, y: np.ndarray, exact: bool, limit: int, rtol: float
+            ) -> tuple[np.ndarray, float, np.ndarray, np.ndarray, int]:
+        """Levenberg–Marquardt on Φ(u = U y) from y, on the distance vectors' Jacobian
+        (``exact``) or m mᵀ, until an iteration lowers Φ by less than ``rtol`` of it.
+        Collective."""
+        comm = self.rf.fp.comm
+        phi, r, M = self._residuals(U @ y, exact)
         mu = 1e-4
         its = 0
         J = np.einsum("nij,njk->nik", M, U).reshape(-1, y.size)
         G = comm.allreduce(J.T @ J, op=MPI.SUM)
         b = comm.allreduce(J.T @ r.ravel(), op=MPI.SUM)
-        for its in range(1, INNER_ITERATIONS + 1):  # noqa: B007  (returned)
+        for its in range(1, limit + 1):  # noqa: B007  (returned)
             step = -_pinv(G + mu * np.diag(np.diag(G))) @ b
             predicted = -(b @ step + 0.5 * step @ G @ step)
-            if predicted <= INNER_RTOL * phi:
+            if predicted <= rtol * phi:
                 break
             yn = y + step
-            phin, rn, Mn = self._residuals(U @ yn)
+            phin, rn, Mn = self._residuals(U @ yn, exact)
             if phin < phi:
                 decrease = phi - phin
                 y, phi, r, M = yn, phin, rn, Mn
@@ -198,7 +219,7 @@ class _Profile:
                 G = comm.allreduce(J.T @ J, op=MPI.SUM)
                 b = comm.allreduce(J.T @ r.ravel(), op=MPI.SUM)
                 mu = max(mu / 5.0, 1e-12)
-                if decrease <= INNER_RTOL * phi:
+                if decrease <= rtol * phi:
                     break
             else:
                 mu *= 8.0
@@ -222,7 +243,7 @@ class _Profile:
             SB, cols = self._columns(dtn)
             U = np.stack(cols + self.rigid, axis=2) if cols or self.rigid else \
                 np.zeros((self.X.shape[0], 3, 0))
-            y, phi, r, M, its = self._fit(U, self.y_warm)
+            y, phi, r, M, its = self._fit(U, self.y_warm if WARM_START else None)
             self.last_y = y
             a, c = y[:SB.shape[1]], y[SB.shape[1]:]
             x = rf.join(E_free, SB @ a, c, theta=theta)
@@ -311,6 +332,14 @@ def profiled_lnE_of(point: _Point, rf: ReducedFunctional, s_theta: np.ndarray) -
                        correlation=C_units / np.outer(d, d))
 
 
+def model_at(rf: ReducedFunctional, opts: Any, x: np.ndarray, basis: np.ndarray
+             ) -> ProfiledLnE:
+    """The uncertainty model at x's E and θ, the forces fitted anew from zero coefficients
+    (for a result whose run's model is gone: a resume past it). Collective."""
+    prof = _Profile(rf, basis, x)
+    return profiled_lnE_of(prof.reported(prof.at(prof.z_of(x))), rf, prof.s_theta)
+
+
 def check_profiled(rf: ReducedFunctional, force_basis: str) -> None:
     """Refuse what the profiled mode cannot do, before anything runs."""
     from .nonlinear import HyperelasticProblem
@@ -349,6 +378,7 @@ def run(rf: ReducedFunctional, opts: Any, x: np.ndarray, basis: np.ndarray, E_mi
         record(point.x, "initial", advance=False)
     mu = float(counter.get("profiled_mu", 0.0))
     rejections = 0
+    restarts = 0
     reason = "converged"
     while True:
         step, _ = point.model()
@@ -363,6 +393,24 @@ def run(rf: ReducedFunctional, opts: Any, x: np.ndarray, basis: np.ndarray, E_mi
                     point = last
                     prof.y_warm = counter["profiled_y"] = prof.last_y
                     record(point.x, "profiled")
+            # the warm-started fits may have carried a local minimum of the force fit along
+            # the path: refit from zero coefficients here, and go on if that fits better
+            if restarts < MAX_RESTARTS and counter["it"] < opts.max_iterations:
+                restarts += 1
+                kept = prof.y_warm
+                prof.y_warm = None
+                cold = prof.at(point.z)
+                if cold.phi < point.phi * (1.0 - 1e-9):
+                    log.info("profiled: a fit from zero coefficients at E %s lowers phi "
+                             "%.6e -> %.6e; going on from it",
+                             ", ".join(f"{e:.6g}" for e in point.x[rf.E_slice]), point.phi,
+                             cold.phi)
+                    point = cold
+                    prof.y_warm = counter["profiled_y"] = prof.last_y
+                    record(point.x, "profiled")
+                    mu = 0.0
+                    continue
+                prof.y_warm = kept
             reason = "converged"
             break
         if counter["it"] >= opts.max_iterations:

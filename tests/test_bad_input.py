@@ -576,6 +576,11 @@ def test_trust_warnings(case):
     assert "exceeds the moving surfaces' mean edge length" in w[2] and "80 %" in w[3]
     w = trust_warnings(rf, rf.join([1e9], np.zeros(rf.n_F)), "converged", 1e-3, E_min=1e-5)
     assert len(w) == 1 and "beyond 1e+06" in w[0]
+    # run down near the bound (the curved tube under bending ended at 1.55e-5, bound 1e-5)
+    w = trust_warnings(rf, rf.join([1.55e-5], np.zeros(rf.n_F)), "converged", 1e-3, E_min=1e-5)
+    assert len(w) == 1 and "within a factor 10 of its lower bound" in w[0], w
+    assert trust_warnings(rf, rf.join([1.1e-4], np.zeros(rf.n_F)), "converged", 1e-3,
+                          E_min=1e-5) == []
     rf.fp.destroy()
 
 

@@ -17,7 +17,7 @@ import pytest
 
 from femreg_fenicsx import FemregError
 from femreg_fenicsx import mesh as meshmod
-from femreg_fenicsx import profiled
+from femreg_fenicsx import optimizer, profiled
 from femreg_fenicsx.experiments import synthetic_targets
 from femreg_fenicsx.forward import ForwardProblem
 from femreg_fenicsx.misfit import (TargetSurface, closest_point_jacobian, closest_points,
@@ -145,7 +145,11 @@ def test_profiled_mode_recovers_table1_cases(md, case):
     res = estimate(rf, EstimateOptions(mode="profiled", force_basis="polynomial"))
     assert res.reason == "converged" and not res.warnings, (res.reason, res.warnings)
     assert res.E["inner"] == pytest.approx(case[0], rel=1e-3)
-    assert res.iterations <= 10, res.iterations
+    # the run, then the start check from the other side (on by default in this mode)
+    first, check = res.trials
+    assert first["iterations"] <= 10 and check["start_check"], res.trials
+    assert check["start_E"]["inner"] < case[0] < first["start_E"]["inner"], res.trials
+    assert check["E"]["inner"] == pytest.approx(first["E"]["inner"], rel=1e-3)
     assert res.lnE_std["inner"] > 0
     # the controls it reports reproduce its misfit
     assert rf(res.x) == pytest.approx(res.phi, rel=1e-9)
@@ -153,9 +157,11 @@ def test_profiled_mode_recovers_table1_cases(md, case):
 
 
 @pytest.mark.serial
-def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp):
-    """Killed after 2 outer iterations and resumed: the checkpoint holds E, the damping and
-    the inner fit's coefficients, so the run goes on as it would have: the same E to the
+@pytest.mark.parametrize("kill_at", [2, 7])
+def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp, kill_at):
+    """Killed after 2 outer iterations (in the run) or 7 (in its start check, the run took
+    4 or 5) and resumed: the checkpoint holds E, the damping, the inner fit's coefficients
+    and the first run's answer, so the run goes on as it would have: the same E to the
     optimizer's tolerance (lnE_step_tol, 1e-5), the same iteration count within the last
     step. Alone in a process the two runs agree bitwise; after other runs (this file's
     order) they ended 7e-7 apart. A bitwise repetition of one profiled point (same z, same
@@ -168,10 +174,10 @@ def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp):
     rf.fp.destroy()
 
     def kill(r):
-        if r["iteration"] >= 2:
+        if r["iteration"] >= kill_at:
             raise KeyboardInterrupt
 
-    d = shared_tmp / "run"
+    d = shared_tmp / f"run{kill_at}"
     rf = _rf(md, 100.0, 200.0)
     with pytest.raises(KeyboardInterrupt):
         estimate(rf, opts, outdir=d, on_iteration=kill)
@@ -181,6 +187,39 @@ def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp):
     rf.fp.destroy()
     assert abs(res.iterations - full.iterations) <= 1, (res.iterations, full.iterations)
     assert res.E["inner"] == pytest.approx(full.E["inner"], rel=1e-5, abs=0)
+    assert [t.get("start_check", False) for t in res.trials] == [False, True]
+    # (the std scales with the residuals' σ̂, here the basis' 1e-6-sized misfit, which the
+    # inner fits' minima move by 0.4 %)
+    assert res.lnE_std["inner"] == pytest.approx(full.lnE_std["inner"], rel=0.05)
+
+
+def test_start_check_mirrors_the_start_and_warns_on_a_spread(md):
+    """The start check's start is the first start reflected about the answer in ln E (at
+    least a factor 2 away); two answers more than a standard deviation apart give a
+    warning naming both, and where no std exists, more than 100 lnE_step_tol apart —
+    unless one fits decisively worse for the noise level (a likelihood ratio)."""
+    rf = _rf(md, 100.0, 200.0)
+    x = rf.initial_controls()
+    trials = [{"start_E": {"inner": 200.0}, "E": {"inner": 80.0}, "x": x.tolist()}]
+    assert optimizer._mirrored_start(rf, trials, 1e-5)[rf.E_slice][0] == pytest.approx(32.0)
+    trials[0]["start_E"]["inner"] = 85.0  # close to the answer: a factor 2 the other way
+    assert optimizer._mirrored_start(rf, trials, 1e-5)[rf.E_slice][0] == pytest.approx(40.0)
+    spread = {"runs": [{"start_E": {"inner": 200.0}, "E": {"inner": 92.5}, "phi": 2.2755e-2},
+                       {"start_E": {"inner": 33.3}, "E": {"inner": 59.3}, "phi": 2.2777e-2}],
+              "reported": 1}
+    w = optimizer.start_warnings(rf, spread, {"inner": 0.3}, 1e-5)
+    assert len(w) == 1 and "depends on the start" in w[0] and "1.5 standard deviations" in w[0]
+    assert optimizer.start_warnings(rf, spread, {"inner": 0.5}, 1e-5) == []
+    spread["runs"][1]["E"]["inner"] = 92.5 * (1 + 5e-4)
+    assert optimizer.start_warnings(rf, spread, None, 1e-5) == []
+    spread["runs"][1]["E"]["inner"] = 92.5 * (1 + 5e-3)
+    assert "0.5 % apart" in optimizer.start_warnings(rf, spread, None, 1e-5)[0]
+    # a second answer that fits decisively worse (2 dphi / sigma^2 > 4) is ruled out
+    spread["runs"][1]["E"]["inner"] = 59.3
+    assert optimizer.start_warnings(rf, spread, {"inner": 0.3}, 1e-5, sigma=0.0125)  # 0.28
+    spread["runs"][1]["phi"] = 2.2755e-2 + 2.5 * 0.0125**2
+    assert optimizer.start_warnings(rf, spread, {"inner": 0.3}, 1e-5, sigma=0.0125) == []
+    rf.fp.destroy()
 
 
 def test_profiled_mode_refuses_nodal_forces():
@@ -220,3 +259,21 @@ def test_profiled_serial_equals_parallel(sphere_msh, md):
     assert par[2] == ser[2] == "converged"
     assert abs(par[1] - ser[1]) <= 1, (par, ser)
     assert par[0] == pytest.approx(ser[0], rel=1e-5, abs=0), (par, ser)
+
+
+def test_cli_profiled_table1_case(shared_tmp):
+    """`femreg table1 --mode profiled --force-basis polynomial --no-check-start`: the case
+    within 0.1 %, one run, the options recorded."""
+    import json
+
+    from femreg_fenicsx import cli
+
+    out = shared_tmp / "t1"
+    assert cli.main(["table1", "-o", str(out), "--mesh-size", str(H), "--cases", "450",
+                     "--mode", "profiled", "--force-basis", "polynomial",
+                     "--no-check-start"]) == 0
+    MPI.COMM_WORLD.Barrier()
+    data = json.loads((out / "table1.json").read_text())
+    assert data["options"]["mode"] == "profiled" and data["options"]["check_start"] is False
+    (case,) = data["cases"]
+    assert abs(case["rel_error"]) < 1e-3 and case["iterations"] <= 10, case

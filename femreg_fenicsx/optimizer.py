@@ -1138,7 +1138,9 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         if ev is None:
             elog.put("trial", {"x": x}, trial=trial, it0=counter["it"])
         it_trial0 = counter["it"]
-        start_E = _E_dict(rf, x)
+        # the trial's own start (a resumed trial: its first record, not the checkpoint)
+        start_E = next((r["E"] for r in rec.records if r["trial"] == trial + 1),
+                       _E_dict(rf, x))
         if trial == n_trials:  # the check has its own iteration budget
             run_opts = dataclasses.replace(opts, max_iterations=counter["it"] + opts.max_iterations)
         else:

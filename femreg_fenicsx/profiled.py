@@ -59,6 +59,9 @@ WARM_START = True
 #: at convergence, refit from zero coefficients and go on from there if it fits better, at
 #: most this many times (the warm starts can carry a local minimum of the fit along)
 MAX_RESTARTS = 3
+#: ... when the refit lowers Φ by more than this fraction (a smaller gain is the fit's
+#: rounding: with 1e-9 a resumed Table 1 run on 0.11 took 11 more iterations to the same E)
+RESTART_GAIN = 1e-3
 #: rejected outer steps in a row before the run gives up ("no descent direction")
 MAX_REJECTIONS = 12
 
@@ -400,7 +403,7 @@ def run(rf: ReducedFunctional, opts: Any, x: np.ndarray, basis: np.ndarray, E_mi
                 kept = prof.y_warm
                 prof.y_warm = None
                 cold = prof.at(point.z)
-                if cold.phi < point.phi * (1.0 - 1e-9):
+                if cold.phi < point.phi * (1.0 - RESTART_GAIN):
                     log.info("profiled: a fit from zero coefficients at E %s lowers phi "
                              "%.6e -> %.6e; going on from it",
                              ", ".join(f"{e:.6g}" for e in point.x[rf.E_slice]), point.phi,

@@ -1137,7 +1137,9 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
             x = rf.join(E0, f0, theta=theta)
         if ev is None:
             elog.put("trial", {"x": x}, trial=trial, it0=counter["it"])
-        it_trial0 = counter["it"]
+        # (a resumed trial counts from its first record: its initial point's iteration)
+        it_trial0 = min((r["iteration"] for r in rec.records if r["trial"] == trial + 1),
+                        default=counter["it"])
         # the trial's own start (a resumed trial: its first record, not the checkpoint)
         start_E = next((r["E"] for r in rec.records if r["trial"] == trial + 1),
                        _E_dict(rf, x))

@@ -164,14 +164,19 @@ def test_profiled_mode_recovers_table1_cases(md, case):
 @pytest.mark.parametrize("kill_at", [2, 7])
 def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp, kill_at):
     """Killed after 2 outer iterations (in the run) or 7 (in its start check, the run took
-    4 or 5) and resumed: the checkpoint holds E, the damping, the inner fit's coefficients
-    and the first run's answer, so the run goes on as it would have: the same E to the
-    optimizer's tolerance (lnE_step_tol, 1e-5), the same iteration count within the last
-    step. Alone in a process the two runs agree bitwise; after other runs (this file's
-    order) they ended 7e-7 apart. A bitwise repetition of one profiled point (same z, same
+    4 to 7) and resumed: the checkpoint holds E, the damping, the inner fit's coefficients
+    and the first run's answer, so the run goes on as it would have: the same reported E
+    to the optimizer's tolerance (lnE_step_tol, 1e-5), the run's iteration count within
+    its refit, and every trial's count that of its records (the iterations before the kill
+    included). Alone in a process the two runs agree bitwise; after other runs (this
+    file's order) they do not: a bitwise repetition of one profiled point (same z, same
     start) is exact, so it is the rounding of array sums, which depends on where numpy's
-    buffers lie, that the inner fits amplify: which region of a target triangle a vertex's
-    closest point is in decides its Jacobian, and which local minimum the fit ends in."""
+    buffers lie, that the inner fits amplify — which region of a target triangle a
+    vertex's closest point is in decides its Jacobian, and which local minimum the fit
+    ends in. Measured: the run's refit from zero taken or not (5 or 7 iterations, E 4e-6
+    apart), and the check from below stopping at a stationary point of a worse branch of
+    the fit (E 86.8, Φ 6.2e-3, ruled out) or reaching the answer (Φ 1.3e-9), either way
+    in one process. So the check's own path is not compared, only what it reports."""
     opts = EstimateOptions(mode="profiled", force_basis="polynomial")
     rf = _rf(md, 100.0, 200.0)
     full = estimate(rf, opts)
@@ -189,9 +194,13 @@ def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp, k
     rf = _rf(md, 100.0, 200.0)
     res = estimate(rf, opts, outdir=d, resume=True)
     rf.fp.destroy()
-    assert abs(res.iterations - full.iterations) <= 1, (res.iterations, full.iterations)
     assert res.E["inner"] == pytest.approx(full.E["inner"], rel=1e-5, abs=0)
     assert [t.get("start_check", False) for t in res.trials] == [False, True]
+    assert abs(res.trials[0]["iterations"] - full.trials[0]["iterations"]) <= 2
+    for t in res.trials:
+        steps = [r for r in res.history if r["trial"] == t["trial"] and r["block"] != "initial"]
+        assert t["iterations"] == len(steps), (t, [r["iteration"] for r in steps])
+    assert res.iterations == len(res.history) - 2  # one initial record per trial
     # (the std scales with the residuals' σ̂, here the basis' 1e-6-sized misfit, which the
     # inner fits' minima move by 0.4 %)
     assert res.lnE_std["inner"] == pytest.approx(full.lnE_std["inner"], rel=0.05)

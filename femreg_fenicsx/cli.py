@@ -400,6 +400,9 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         scene.with_E(true_E)  # validates the names
         targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward,
                                     denoise=args.denoise_targets, smooth=smooth)
+    targets = {n: dataclasses.replace(t, rim=args.target_rim)
+               if isinstance(t, TargetSurface) and t.rim != args.target_rim else t
+               for n, t in targets.items()}
     fp = forward_problem(scene, md, reuse=_reuse(args), solver=args.solver,
                         discretization=args.element)
     # checks the targets against their surfaces, and the parameter controls
@@ -874,6 +877,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--smooth-targets", type=int, default=None, metavar="LEVELS",
                    help="refine targets onto PN-triangle patches, removing their facet bias "
                         "(default 2 with --denoise-targets, else 0)")
+    e.add_argument("--target-rim", default="plane", choices=["plane", "closest"],
+                   help="beyond an open target's boundary (a cut surface, a box face): "
+                        "'plane' (default) counts only the distance along the normal there, as "
+                        "if the surface went on flat; 'closest' the plain closest point, which "
+                        "noise on the boundary biases (measured on the layered box with 1%% "
+                        "noise: E 30 %% low); no effect on closed targets")
     e.add_argument("--target-labels", metavar="FILE",
                    help="the other (fixed) day's label image: the targets of the moving "
                         "surfaces are its label boundaries (label map from --labels or the "

@@ -104,3 +104,39 @@ def test_reported_std_matches_scatter():
     ratio = float(np.mean(given)) / observed
     assert 0.6 < ratio < 1.4, (ratio, observed, np.mean(given))
     assert np.mean(rms_based) <= np.mean(est) < np.mean(given), (rms_based, est, given)
+
+
+def test_noisy_open_targets_are_not_biased_by_their_rims(box_mesh):
+    """The layered box (bottom fixed, top face loaded, top-layer E 30 against 10) with noise
+    σ = 0.01 on every target vertex, PN-smoothed, 12 seeds, joint mode from E 60: both
+    targets are open (the top face and the interface end at the sides). With the plain
+    closest point (rim = "closest") the ragged rims pull the moving rims inwards and E
+    comes out 31 % low on average (ln −0.38, the scatter 0.13: every seed low); with the
+    rim's tangent plane (the default) the mean is within 0.2 in ln E and the reported std
+    matches the scatter (measured: −0.09 ± 0.04, scatter 0.15 against stds of 0.14)."""
+    import dataclasses
+
+    from femreg_fenicsx.experiments import synthetic_targets
+    from femreg_fenicsx.forward import ForwardProblem
+    from femreg_fenicsx.optimizer import estimate
+    from femreg_fenicsx.reduced import ReducedFunctional
+
+    scene = meshmod.layered_box_scene(mesh_size=0.5)
+    opts = EstimateOptions(force_basis="polynomial", noise_fraction=0.1, check_start=False)
+    ln, std = {"plane": [], "closest": []}, []
+    for seed in range(10, 22):
+        noisy = synthetic_targets(scene, box_mesh, E_true={"top": 30.0}, pressure=1.0,
+                                  noise=0.01, seed=seed, smooth=2)
+        for rim in ln:
+            targets = {k: dataclasses.replace(t, rim=rim) for k, t in noisy.items()}
+            rf = ReducedFunctional(ForwardProblem(scene.with_E({"top": 60.0}), box_mesh),
+                                   targets)
+            res = estimate(rf, opts)
+            rf.fp.destroy()
+            ln[rim].append(math.log(res.E["top"] / 30.0))
+            if rim == "plane":
+                std.append(res.lnE_std["top"])
+    plane, closest = np.array(ln["plane"]), np.array(ln["closest"])
+    assert closest.mean() < -0.25 and np.all(closest < 0), closest  # the bias it removes
+    assert abs(plane.mean()) < 0.2, plane
+    assert 0.6 < plane.std(ddof=1) / np.mean(std) < 1.6, (plane.std(ddof=1), np.mean(std))

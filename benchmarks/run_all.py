@@ -75,6 +75,8 @@ BENCHES = (
     Bench("force_basis", "bench_force_basis.py", what="force bases on loads outside them"),
     Bench("tube", "bench_tube.py", full=("--max-iterations", "1500"),
           what="a curved tube: force bases, identifiability and recovered E per load"),
+    Bench("basis_check", "bench_basis_check.py",
+          what="E with a richer force basis: does the basis check see the error?"),
     Bench("rim", "bench_rim.py", what="noisy open targets: the rims' tangent planes against "
                                       "plain closest points"),
     Bench("uncertainty", "bench_uncertainty.py", quick=("--seeds", "2", "--true-E", "50",

@@ -273,7 +273,8 @@ def _options(args: argparse.Namespace) -> Any:
                            force_basis=args.force_basis, force_degree=args.force_degree,
                            force_modes=args.force_modes, noise=args.noise_level,
                            noise_fraction=_noise_fraction(args),
-                           valley_steps=args.valley_steps, check_start=args.check_start)
+                           valley_steps=args.valley_steps, check_start=args.check_start,
+                           basis_check=args.basis_check)
 
 
 def _noise_fraction(args: argparse.Namespace) -> float:
@@ -442,6 +443,12 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         std = (res.parameter_std or {}).get(name)
         _say(f"  {name} = {v:.6g}" + (f"  ± {std:.2g} (1σ, linearized)" if std is not None
                                       else ""))
+    bc = res.basis_check
+    if bc:
+        _say(f"  basis check: with {bc['richer']} ln E changes by "
+             + ", ".join(f"{k} {v:+.3g}" + (f" ({bc['in_std'][k]:.2g} std)"
+                                           if bc["in_std"].get(k) is not None else "")
+                         for k, v in bc["ln_change"].items()))
     chk = res.discretization_check
     if chk and "relative_change" in chk:
         _say(f"  discretization check: on {chk['element']} ({chk['dofs']} dofs) E changes by "
@@ -786,6 +793,11 @@ def _add_estimate_options(p: argparse.ArgumentParser) -> None:
                         "report the lower misfit and warn if the two answers differ by more "
                         "than a standard deviation while fitting about equally well "
                         "(default: on with --mode profiled, off otherwise)")
+    p.add_argument("--basis-check", action="store_true",
+                   help="after the estimate, estimate again with a richer force basis "
+                        "(polynomial degree + 2, Laplace-Beltrami (floor(sqrt k) + 2)^2 modes) "
+                        "from the answer, and warn if E moves by more than 3 standard "
+                        "deviations: then the basis, not the data, decides E")
     p.add_argument("--valley-steps", type=int, default=3, metavar="N",
                    help="after convergence, at most N steps along a valley where E and the "
                         "forces trade off, where the profiled Gauss-Newton model says E would "

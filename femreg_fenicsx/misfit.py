@@ -37,7 +37,7 @@ from femreg_fenicsx.exceptions import TargetError
 __all__ = ["AnalyticSphere", "DistanceMap", "TargetSurface", "check_target_placement",
            "check_targets", "closest_point_backend", "closest_points", "jet_denoise",
            "point_triangle_closest", "residual_jacobian", "residuals", "self_intersections",
-           "sphere_target", "target_from_displacement"]
+           "sphere_target", "tangent_skirt", "target_from_displacement"]
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +68,9 @@ def _frozen_copy(a: np.ndarray, dtype: type) -> np.ndarray:
 
 #: what an open target's rim does to the distance (see :class:`TargetSurface`)
 RIM_MODES = ("plane", "closest")
+#: the tangent skirt's width beyond an open target's rim, as a fraction of the diagonal
+#: of the target's bounding box
+SKIRT_WIDTH = 0.2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,14 +93,16 @@ class TargetSurface:
             none is given: the final residuals of denoised targets are what denoising left,
             correlated over the fit radius, far below the data's accuracy.
         rim: What lies beyond an open surface's boundary (its rim): ``"plane"`` (default)
-            — the surface continues as its tangent plane there, so a point whose closest
-            point is on the rim keeps only the distance along the normal (of the rim
-            edge's triangle, or the rim vertex's normal); ``"closest"`` — the plain closest
-            point on the rim. A rim is where a segmentation or a cut ends the surface, not
-            where the organ does, and its closest-point distance is one-sided: a moving
-            vertex just outside a noisy target's ragged rim is pulled inwards, one just
-            inside is not pushed out, so the noise contracts the rim (and through the
-            Poisson effect biases E). No effect on closed surfaces.
+            — the surface goes on in its tangent planes, a skirt of two triangles per rim
+            edge :data:`SKIRT_WIDTH` of its size wide (:func:`tangent_skirt`), so a point
+            beyond the rim keeps only about its distance along the normal; ``"closest"`` —
+            the plain closest point on the rim. A rim is where a segmentation or a cut ends
+            the surface, not where the organ does, and its closest-point distance is
+            one-sided: a moving vertex just outside a noisy target's ragged rim is pulled
+            inwards, one just inside is not pushed out, so noise contracts the rim (and
+            through the Poisson effect biases E). Closest points on the skirt are closest
+            points on a surface like any other: Φ stays continuous, its gradient d. No
+            effect on closed surfaces.
 
     The arrays are read-only copies: a surface does not change after construction, so its
     closest-point search structure (libigl's AABB tree or the scipy fallback's KD-tree) is
@@ -178,32 +183,45 @@ class TargetSurface:
         structure never goes stale."""
         cache = self._kept()
         if backend not in cache:
+            V, F = self._mesh()
             if backend == "libigl":
                 tree = _igl.AABB()
-                tree.init(self.vertices, self.triangles)
+                tree.init(V, F)
                 cache[backend] = tree
             else:
-                cache[backend] = _ScipyClosest(self.vertices, self.triangles)
+                cache[backend] = _ScipyClosest(V, F)
         return cache[backend]
 
     def _vertex_normals(self) -> np.ndarray:
-        """Unit vertex normals (the given ``normals``, else :func:`vertex_normals`; signs
-        arbitrary), computed on first use and kept with the search structures."""
+        """Unit vertex normals of :meth:`_mesh` (the given ``normals``, else
+        :func:`vertex_normals`; a skirt vertex takes its rim vertex's; signs arbitrary),
+        computed on first use and kept with the search structures."""
         cache = self._kept()
         if "vertex_normals" not in cache:
-            cache["vertex_normals"] = (self.normals if self.normals is not None
-                                       else vertex_normals(self.vertices, self.triangles))
+            N = (self.normals if self.normals is not None
+                 else vertex_normals(self.vertices, self.triangles))
+            src = self._kept_mesh()[2]
+            cache["vertex_normals"] = N if src is None else np.concatenate([N, N[src]])
         return cache["vertex_normals"]
 
-    def _rim(self) -> _Rim | None:
-        """The rim of an open surface with ``rim = "plane"`` (else None), computed on first
-        use and kept."""
-        if self.rim != "plane":
-            return None
+    def _mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The triangles closest points are searched on: the surface's own, and for an open
+        one with ``rim = "plane"`` its :func:`tangent_skirt` appended (indices below the
+        surface's own counts are the surface's)."""
+        V, F, _ = self._kept_mesh()
+        return V, F
+
+    def _kept_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         cache = self._kept()
-        if "rim" not in cache:
-            cache["rim"] = _Rim.of(self.vertices, self.triangles)
-        return cache["rim"]
+        if "mesh" not in cache:
+            skirt = tangent_skirt(self.vertices, self.triangles) if self.rim == "plane" else None
+            if skirt is None:
+                cache["mesh"] = (self.vertices, self.triangles, None)
+            else:
+                Vs, Fs, src = skirt
+                cache["mesh"] = (np.concatenate([self.vertices, Vs]),
+                                 np.concatenate([self.triangles, Fs]), src)
+        return cache["mesh"]
 
     @classmethod
     def from_file(cls, path: Path | str, name: str) -> TargetSurface:
@@ -676,6 +694,58 @@ class AnalyticSphere:
         self.faceted(subdivisions).write(path)
 
 
+def tangent_skirt(V: np.ndarray, F: np.ndarray, width: float | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """A strip of triangles continuing an open surface beyond its rim in its tangent
+    planes. Each rim edge gets its own strip, ``width`` wide (default :data:`SKIRT_WIDTH`
+    of the bounding box's diagonal), in its triangle's plane, normal to the edge: no crease
+    along the rim, so a point beyond a rim edge keeps exactly its distance from that plane.
+    At a rim vertex a triangle between its two edges' strips closes the gap (or overlaps:
+    where the rim turns inwards), a crease only along those fans. Returns (the new
+    vertices, the new triangles, indexed with the new vertices after V's, the rim vertex
+    each new vertex continues), or None for a closed surface."""
+    V = np.asarray(V, dtype=float)
+    F = np.asarray(F)
+    nv = len(V)
+    # each triangle's edges (a, b) in its own orientation, with the opposite vertex c
+    a = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
+    b = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
+    c = np.concatenate([F[:, 2], F[:, 0], F[:, 1]])
+    _, inverse, counts = np.unique(np.minimum(a, b) * nv + np.maximum(a, b),
+                                   return_inverse=True, return_counts=True)
+    rim = np.flatnonzero(counts[inverse.ravel()] == 1)
+    if not rim.size:
+        return None
+    a, b, c = a[rim], b[rim], c[rim]
+    ne = len(rim)
+    n = np.cross(V[b] - V[a], V[c] - V[a])
+    o = np.cross(V[b] - V[a], n)  # in the triangle's plane, normal to the edge
+    o *= np.where(np.einsum("ei,ei->e", o, V[c] - V[a]) > 0, -1.0, 1.0)[:, None]  # outwards
+    o /= np.linalg.norm(o, axis=1)[:, None]
+    if width is None:
+        width = SKIRT_WIDTH * float(np.linalg.norm(V.max(axis=0) - V.min(axis=0)))
+    # new vertices: a + w o and b + w o per edge (ids nv + 2e and nv + 2e + 1)
+    Vn = np.empty((2 * ne, 3))
+    Vn[0::2] = V[a] + width * o
+    Vn[1::2] = V[b] + width * o
+    src = np.empty(2 * ne, dtype=np.int64)
+    src[0::2], src[1::2] = a, b
+    ia, ib = nv + 2 * np.arange(ne), nv + 2 * np.arange(ne) + 1
+    # (a, b, c) is the triangle's orientation; (b, a, a', b') continues it across the edge
+    tris = [np.c_[b, a, ia], np.c_[b, ia, ib]]
+    # the fans: at a rim vertex with two rim edges, between their strips' outer corners
+    ends = np.concatenate([a, b])
+    ids = np.concatenate([ia, ib])
+    order = np.argsort(ends, kind="stable")
+    ends, ids = ends[order], ids[order]
+    first = np.flatnonzero(np.r_[True, ends[1:] != ends[:-1]])
+    size = np.diff(np.r_[first, len(ends)])
+    two = first[size == 2]
+    if two.size:
+        tris.append(np.c_[ends[two], ids[two], ids[two + 1]])
+    return Vn, np.concatenate(tris), src
+
+
 def target_from_displacement(name: str, coords: np.ndarray, triangles: np.ndarray,
                              displacement: np.ndarray) -> TargetSurface:
     """The deformed surface (coords + displacement) with the same triangles; open when the
@@ -805,7 +875,8 @@ def closest_points(P: np.ndarray, target: TargetSurface | AnalyticSphere, *,
         if _igl is None:
             raise TargetError("closest_points: libigl is not installed")
         tree = target._search("libigl")
-        _, I, C = tree.squared_distance(target.vertices, target.triangles, P)
+        V, F = target._mesh()
+        _, I, C = tree.squared_distance(V, F, P)
         return np.asarray(C), np.asarray(I, dtype=np.int64)
     if backend != "scipy":
         raise TargetError(f"closest_points: backend = {backend!r}, expected 'libigl' or 'scipy'")
@@ -860,7 +931,7 @@ class DistanceMap:
             C[at_centre] = c + [0.0, 0.0, target.radius]
             C[~at_centre] = target.closest_points(X[~at_centre])
         else:
-            C, _, _ = _matched(X, target)
+            C, _ = closest_points(X, target)
         return cls(origin=lo, spacing=h, values=(X - C).reshape(*n, 3), name=target.name)
 
     def __call__(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -920,153 +991,9 @@ def residuals(P: np.ndarray, target: Target) -> tuple[np.ndarray, np.ndarray]:
         return d, np.einsum("nij,ni->nj", J, d)
     if isinstance(target, AnalyticSphere):
         return target.residuals(P)
-    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
-    C, I, rim = _matched(P, target)
+    C, _ = closest_points(P, target)
     d = P - C
-    if rim is None or not np.any(rim[2]):
-        return d, d
-    g = d.copy()
-    g[rim[0]] += rim[2]  # a rim corner's wedge: its normal turns with P
-    return d, g
-
-
-def _matched(P: np.ndarray, target: TargetSurface
-             ) -> tuple[np.ndarray, np.ndarray,
-                        tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
-    """(the points C that P's distance vectors P − C end at, their triangles, the rim's
-    (mask, normals, gradient corrections) or None): the closest points, except where one
-    lies on an open target's rim (``rim = "plane"``): there C is P's projection onto the
-    tangent plane, so P − C = n (n · (P − C_closest)). That is continuous where the closest
-    point enters the rim (the distance vector is along n there), and beyond a rim edge
-    ½|P − C|² still has the gradient P − C (C moves along the rim, perpendicular to n);
-    in a rim corner's wedge the normal turns with P, and the gradient is P − C plus the
-    correction."""
-    C, I = closest_points(P, target)
-    hit, n, extra = _on_rim(P, C, I, target)
-    if not np.any(hit):
-        return C, I, None
-    C = C.copy()
-    C[hit] = P[hit] - n * np.einsum("ki,ki->k", n, P[hit] - C[hit])[:, None]
-    return C, I, (hit, n, extra)
-
-
-def _barycentric(C: np.ndarray, I: np.ndarray, target: TargetSurface
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(the triangles I's vertex indices, their corners A, B, D, and the barycentric
-    coordinates (k, 3) of points C in their planes)."""
-    V, F = target.vertices, target.triangles[I]
-    A, B, D = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
-    M = np.stack([B - A, D - A], axis=2)
-    vw = np.linalg.solve(np.einsum("kia,kib->kab", M, M),
-                         np.einsum("kia,ki->ka", M, C - A)[:, :, None])[:, :, 0]
-    return F, A, B, D, np.c_[1.0 - vw.sum(axis=1), vw]
-
-
-@dataclasses.dataclass(frozen=True)
-class _Rim:
-    """An open surface's rim: its edges (sorted keys i·n + j) and their triangles' unit
-    normals; per vertex (n-arrays) whether it is on the rim and, for one with two rim
-    edges, their unit directions away from it and their triangles' normals (turned to
-    agree)."""
-
-    keys: np.ndarray
-    edge_normals: np.ndarray
-    on: np.ndarray
-    two: np.ndarray
-    t: np.ndarray  # (n, 2, 3)
-    n: np.ndarray  # (n, 2, 3)
-
-    @classmethod
-    def of(cls, V: np.ndarray, F: np.ndarray) -> _Rim | None:
-        nv, m = len(V), len(F)
-        pairs = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        lo, hi = pairs.min(axis=1), pairs.max(axis=1)
-        keys, first, counts = np.unique(lo * nv + hi, return_index=True, return_counts=True)
-        one = counts == 1
-        if not np.any(one):
-            return None
-        keys, tri = keys[one], first[one] % m
-        N = np.cross(V[F[tri, 1]] - V[F[tri, 0]], V[F[tri, 2]] - V[F[tri, 0]])
-        N /= np.linalg.norm(N, axis=1)[:, None]
-        ends = np.c_[keys // nv, keys % nv]
-        on = np.zeros(nv, dtype=bool)
-        on[ends.ravel()] = True
-        degree = np.bincount(ends.ravel(), minlength=nv)
-        t = np.zeros((nv, 2, 3))
-        n = np.zeros((nv, 2, 3))
-        slot = np.zeros(nv, dtype=int)
-        for e, (i, j) in enumerate(ends):  # rim edges only: a one-dimensional loop
-            for a, b in ((i, j), (j, i)):
-                if slot[a] < 2:
-                    d = V[b] - V[a]
-                    t[a, slot[a]] = d / np.linalg.norm(d)
-                    n[a, slot[a]] = N[e]
-                slot[a] += 1
-        flip = np.einsum("vi,vi->v", n[:, 0], n[:, 1]) < 0
-        n[flip, 1] *= -1.0
-        return cls(keys=keys, edge_normals=N, on=on, two=degree == 2, t=t, n=n)
-
-
-def _on_rim(P: np.ndarray, C: np.ndarray, I: np.ndarray, target: TargetSurface
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(a mask of the closest points C (on triangles I) of points P that lie on the
-    target's rim, the unit normals (k, 3) their tangent planes take, and the corrections
-    (k, 3) that ∂(½|d|²)/∂P adds to d there). On a rim edge: its triangle's normal, no
-    correction. At a rim vertex v (P in the wedge beyond it, between the planes normal to
-    its two rim edges through v): the two edges' triangle normals blended by how far P is
-    beyond each plane, α_a = −(P − v)·t_a, weight w_a = α_b / (α_a + α_b) for a's, so the
-    normal is continuous where the wedge meets either edge's region (the vertex's own
-    normal, no correction, where it has not two rim edges). With w = P − v, s = n·w and
-    n = b/|b|, b = w_a n_a + (1 − w_a) n_b: ∇(½ s²) = s n + s ((n_a − n_b)·(w − s n) / |b|)
-    ∇w_a, ∇w_a = (α_b t_a − α_a t_b) / (α_a + α_b)²."""
-    rim = target._rim() if len(C) else None
-    if rim is None:
-        return np.zeros(len(C), dtype=bool), np.zeros((0, 3)), np.zeros((0, 3))
-    F, _, _, _, lam = _barycentric(C, I, target)
-    on = lam > 1e-7  # the triangle's vertices the closest point is not opposite to
-    k = on.sum(axis=1)
-    n_v = len(target.vertices)
-    hit = np.zeros(len(C), dtype=bool)
-    normal = np.zeros((len(C), 3))
-    extra = np.zeros((len(C), 3))
-    edge = np.flatnonzero(k == 2)
-    if edge.size:
-        ends = np.argsort(~on[edge], axis=1, kind="stable")[:, :2]
-        i, j = F[edge, ends[:, 0]], F[edge, ends[:, 1]]
-        key = np.minimum(i, j) * n_v + np.maximum(i, j)
-        pos = np.minimum(np.searchsorted(rim.keys, key), len(rim.keys) - 1)
-        yes = rim.keys[pos] == key
-        hit[edge[yes]] = True
-        normal[edge[yes]] = rim.edge_normals[pos[yes]]
-    vert = np.flatnonzero(k <= 1)
-    if vert.size:
-        vid = F[vert, np.argmax(lam[vert], axis=1)]
-        yes = rim.on[vid]
-        vert, vid = vert[yes], vid[yes]
-        hit[vert] = True
-        nrm = target._vertex_normals()[vid].copy()
-        two = rim.two[vid]
-        if np.any(two):
-            w = P[vert[two]] - target.vertices[vid[two]]
-            t, n2 = rim.t[vid[two]], rim.n[vid[two]]
-            alpha = np.maximum(-np.einsum("ki,kji->kj", w, t), 0.0)  # (k, 2)
-            S = alpha.sum(axis=1)
-            pos = S > 0
-            Sq = np.where(pos, S, 1.0)
-            wa = np.where(pos, alpha[:, 1] / Sq, 0.5)
-            b = wa[:, None] * n2[:, 0] + (1.0 - wa)[:, None] * n2[:, 1]
-            nb = np.linalg.norm(b, axis=1)
-            m = b / nb[:, None]
-            nrm[two] = m
-            sdist = np.einsum("ki,ki->k", m, w)
-            c = np.einsum("ki,ki->k", n2[:, 0] - n2[:, 1], w - sdist[:, None] * m) / nb
-            dwa = np.where(pos[:, None], (alpha[:, 1, None] * t[:, 0] - alpha[:, 0, None]
-                                          * t[:, 1]) / (Sq**2)[:, None], 0.0)
-            ex = np.zeros((len(vert), 3))
-            ex[two] = (sdist * c)[:, None] * dwa
-            extra[vert] = ex
-        normal[vert] = nrm
-    return hit, normal[hit], extra[hit]
+    return d, d
 
 
 #: below this fraction of the target's bounding-box diagonal a distance vector has no
@@ -1096,14 +1023,14 @@ def residual_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
     if isinstance(target, AnalyticSphere):
         return target.jacobian(P)
     P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
-    C, I, rim = _matched(P, target)
-    return _distance_jacobian(P, C, I, target, rim)
+    C, I = closest_points(P, target)
+    return _distance_jacobian(P, C, I, target)
 
 
-def _distance_jacobian(P: np.ndarray, C: np.ndarray, I: np.ndarray, target: TargetSurface,
-                       rim: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """:func:`residual_jacobian` of a triangle target from the points C on its triangles I
-    that the distance vectors end at (:func:`_matched`; on the rim n nᵀ)."""
+def _distance_jacobian(P: np.ndarray, C: np.ndarray, I: np.ndarray, target: TargetSurface
+                       ) -> np.ndarray:
+    """:func:`residual_jacobian` of a triangle target from the closest points C on its
+    triangles I."""
     m = P - C
     dist = np.linalg.norm(m, axis=1)
     V = target.vertices
@@ -1111,8 +1038,6 @@ def _distance_jacobian(P: np.ndarray, C: np.ndarray, I: np.ndarray, target: Targ
     m[~tiny] /= dist[~tiny, None]
     if np.any(tiny):
         m[tiny] = _interpolated_normals(target, C[tiny], I[tiny])
-    if rim is not None:
-        m[rim[0]] = rim[1]
     return m[:, :, None] * m[:, None, :]
 
 
@@ -1131,16 +1056,20 @@ def closest_point_jacobian(P: np.ndarray, target: Target) -> np.ndarray:
     if not isinstance(target, TargetSurface):
         return residual_jacobian(P, target)
     P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
-    C, I, rim = _matched(P, target)
-    return _vector_jacobian(C, I, target, rim)
+    C, I = closest_points(P, target)
+    return _vector_jacobian(C, I, target)
 
 
-def _vector_jacobian(C: np.ndarray, I: np.ndarray, target: TargetSurface,
-                     rim: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """:func:`closest_point_jacobian` of a triangle target from the points C on its
-    triangles I that the distance vectors end at (:func:`_matched`; on the rim n nᵀ, the
-    tangent plane's)."""
-    _, A, B, D, lam = _barycentric(C, I, target)
+def _vector_jacobian(C: np.ndarray, I: np.ndarray, target: TargetSurface) -> np.ndarray:
+    """:func:`closest_point_jacobian` of a triangle target from the closest points C on its
+    triangles I."""
+    V, F = target._mesh()
+    F = F[I]
+    A, B, D = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    M = np.stack([B - A, D - A], axis=2)
+    vw = np.linalg.solve(np.einsum("kia,kib->kab", M, M),
+                         np.einsum("kia,ki->ka", M, C - A)[:, :, None])[:, :, 0]
+    lam = np.c_[1.0 - vw.sum(axis=1), vw]
     on = lam > 1e-7  # the triangle's vertices the closest point is not opposite to
     k = on.sum(axis=1)
     n = np.cross(B - A, D - A)
@@ -1156,8 +1085,6 @@ def _vector_jacobian(C: np.ndarray, I: np.ndarray, target: TargetSurface,
         t = corners[rows, ends[:, 1]] - corners[rows, ends[:, 0]]
         t /= np.linalg.norm(t, axis=1)[:, None]
         out[edge] -= t[:, :, None] * t[:, None, :]
-    if rim is not None:
-        out[rim[0]] = rim[1][:, :, None] * rim[1][:, None, :]
     return out
 
 
@@ -1170,9 +1097,8 @@ def residuals_and_jacobian(P: np.ndarray, target: Target, *, vector: bool = Fals
     if not isinstance(target, TargetSurface):
         return residuals(P, target)[0], residual_jacobian(P, target)
     P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
-    C, I, rim = _matched(P, target)
-    J = (_vector_jacobian(C, I, target, rim) if vector
-         else _distance_jacobian(P, C, I, target, rim))
+    C, I = closest_points(P, target)
+    J = _vector_jacobian(C, I, target) if vector else _distance_jacobian(P, C, I, target)
     return P - C, J
 
 
@@ -1183,9 +1109,15 @@ def _interpolated_normals(target: TargetSurface, C: np.ndarray, I: np.ndarray) -
     Where C is on an edge or a vertex, whichever of the triangles sharing it I names gives
     the same line (the same vertex normals, the same weights; a pair turned either way
     spans the same line)."""
-    F, _, _, _, lam = _barycentric(C, I, target)
+    V, F = target._mesh()
+    F = F[I]
+    A, B, D = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     N = target._vertex_normals()[F]  # (k, 3 vertices, 3)
-    lam = np.clip(lam, 0.0, 1.0)
+    # barycentric coordinates of C (in the triangle's plane)
+    M = np.stack([B - A, D - A], axis=2)
+    vw = np.linalg.solve(np.einsum("kia,kib->kab", M, M),
+                         np.einsum("kia,ki->ka", M, C - A)[:, :, None])[:, :, 0]
+    lam = np.clip(np.c_[1.0 - vw.sum(axis=1), vw], 0.0, 1.0)
     ref = N[np.arange(len(F)), np.argmax(lam, axis=1)]
     N = N * np.where(np.einsum("kvi,ki->kv", N, ref) < 0, -1.0, 1.0)[:, :, None]
     m = np.einsum("kv,kvi->ki", lam, N)

@@ -165,6 +165,12 @@ class EstimateOptions:
     #: the misfit in E, or a valley the stopping rule called converged). None (default):
     #: on in the profiled mode, whose runs take a handful of iterations, off otherwise
     check_start: bool | None = None
+    #: after the estimate, estimate again with a richer force basis (polynomial degree + 2,
+    #: Laplace–Beltrami (⌊√k⌋ + 2)² modes: each contains the first), started at the answer,
+    #: and warn when E moves by more than :data:`BASIS_CHECK_STDS` standard deviations: the
+    #: basis, not the data, then decides E (:func:`basis_check`). Off by default (a second,
+    #: warm-started estimate); a force basis only
+    basis_check: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -249,6 +255,13 @@ class EstimateOptions:
         if not isinstance(self.two_trial, bool | np.bool_):
             raise SceneError(f"two_trial = {self.two_trial!r}, expected True or False")
         self.two_trial = bool(self.two_trial)
+        if not isinstance(self.basis_check, bool | np.bool_):
+            raise SceneError(f"basis_check = {self.basis_check!r}, expected True or False")
+        self.basis_check = bool(self.basis_check)
+        if self.basis_check and self.force_basis == "nodal":
+            raise SceneError("basis_check = True needs a force basis (force_basis = "
+                             "'polynomial' or 'laplace-beltrami'): nodal forces have no richer "
+                             "basis")
 
 
 @dataclasses.dataclass
@@ -283,6 +296,8 @@ class EstimationResult:
     #: the estimate's own discretization error, from :func:`discretization_check` (None:
     #: not run)
     discretization_check: dict[str, Any] | None = None
+    #: E with a richer force basis, from :func:`basis_check` (None: not run)
+    basis_check: dict[str, Any] | None = None
     #: the parameter controls at the end, ``{"nu[core]": value}`` (empty: none asked for)
     parameters: dict[str, float] = dataclasses.field(default_factory=dict)
     #: their linearized standard deviations, forces profiled out (nodal forces: under their prior)
@@ -1197,6 +1212,11 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
         warnings += valley_warnings(rf, prof, lnE_std, opts.lnE_step_tol)
     if start_spread is not None:
         warnings += start_warnings(rf, start_spread, lnE_std, opts.lnE_step_tol, sigma)
+    check = None
+    if opts.basis_check:
+        check = basis_check(rf, x, opts, lnE_std)
+        warnings += basis_warnings(check)
+        rf.evaluate(x)  # the answer's state again (the check moved E and the forces)
     for w in warnings:
         log.warning("not trustworthy: %s", w)
     return EstimationResult(
@@ -1213,7 +1233,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
                  **rf.fp.stats.as_dict(), "forward_solves": rf.n_forward,
                  "uncertainty_s": float(counter.get("uncertainty_s", 0.0)),
                  "adjoint_solves": rf.n_adjoint},
-        trials=[{k: v for k, v in t.items() if k != "x"} for t in trials])
+        trials=[{k: v for k, v in t.items() if k != "x"} for t in trials], basis_check=check)
 
 
 def _mirrored_start(rf: ReducedFunctional, trials: list[dict[str, Any]], E_min: float
@@ -1999,6 +2019,76 @@ def discretization_check(rf: ReducedFunctional, x: np.ndarray, *, element: str |
                 "seconds": time.perf_counter() - t0}
     finally:
         hi.destroy()
+
+
+#: A basis check that moves ln E by more than this many of its standard deviations makes
+#: the estimate untrustworthy (measured on exact same-mesh targets, polynomial degree 4 → 6:
+#: Table 1 cases 1.0–1.2, a pinched tube 1.6, a bent tube, whose core E the surfaces do not
+#: determine, 9.4)
+BASIS_CHECK_STDS = 3.0
+#: ... or, where no standard deviation exists, by more than this fraction
+BASIS_CHECK_WARN = 0.05
+
+
+def richer_basis(opts: EstimateOptions) -> EstimateOptions:
+    """The options of :func:`basis_check`'s second estimate: the force basis enriched so that
+    it contains the first (polynomial degree + 2; Laplace–Beltrami (⌊√k⌋ + 2)² modes, the
+    next two 'degrees' on a sphere), without a start check or a basis check of its own."""
+    if opts.force_basis == "polynomial":
+        return dataclasses.replace(opts, force_degree=opts.force_degree + 2, check_start=False,
+                                   basis_check=False)
+    if opts.force_basis == "laplace-beltrami":
+        k = (math.isqrt(opts.force_modes) + 2) ** 2
+        return dataclasses.replace(opts, force_modes=k, check_start=False, basis_check=False)
+    raise SceneError("basis check: nodal forces have no richer basis")
+
+
+def _basis_name(opts: EstimateOptions) -> str:
+    return (f"polynomial d={opts.force_degree}" if opts.force_basis == "polynomial"
+            else f"laplace-beltrami k={opts.force_modes}")
+
+
+def basis_check(rf: ReducedFunctional, x: np.ndarray, opts: EstimateOptions,
+                lnE_std: dict[str, float] | None) -> dict[str, Any]:
+    """The force basis' share in E: E re-estimated with :func:`richer_basis`, started at x (its
+    E, and its forces, which the richer basis contains), and the change of ln E per free
+    subdomain, in standard deviations where ``lnE_std`` has them. A change within the
+    noise is what a richer basis fitting more of the noise does; one far beyond it means
+    that the basis' misfit, not the data, decided E (a model error the std, from the
+    residuals' size, does not contain: a bent tube's core E, exact targets, −9.2 % with a
+    std of 5 %). Collective."""
+    t0 = time.perf_counter()
+    rich = richer_basis(opts)
+    res = estimate(rf, rich, x0=np.asarray(x, dtype=float))
+    E0, _ = rf.split(np.asarray(x, dtype=float))
+    E1, _ = rf.split(res.x)
+    change, in_std = {}, {}
+    for i, sd in enumerate(rf.fp.scene.subdomains):
+        if sd.reference:
+            continue
+        change[sd.name] = float(math.log(E1[i] / E0[i]))
+        std = (lnE_std or {}).get(sd.name)
+        in_std[sd.name] = float(abs(change[sd.name]) / std) if std else None
+    return {"basis": _basis_name(opts), "richer": _basis_name(rich), "E": res.E,
+            "ln_change": change, "in_std": in_std, "iterations": res.iterations,
+            "reason": res.reason, "trusted": res.trusted, "seconds": time.perf_counter() - t0}
+
+
+def basis_warnings(check: dict[str, Any] | None) -> list[str]:
+    """Trust warnings of a :func:`basis_check` result (not collective)."""
+    if not check:
+        return []
+    out = []
+    for name, ch in check["ln_change"].items():
+        n = check["in_std"].get(name)
+        big = n > BASIS_CHECK_STDS if n is not None else abs(ch) > math.log1p(BASIS_CHECK_WARN)
+        if big:
+            by = f"{n:.1f} standard deviations" if n is not None else f"{100 * ch:+.2g} %"
+            out.append(f"E[{name}] moves from {check['E'][name] / math.exp(ch):.6g} to "
+                       f"{check['E'][name]:.6g} ({100 * math.expm1(ch):+.2g} %, {by}) with the "
+                       f"richer force basis {check['richer']}: the basis, not the data, "
+                       "decides E (a model error its standard deviation does not contain)")
+    return out
 
 
 #: A discretization check that moves E by more than this makes the estimate untrustworthy.

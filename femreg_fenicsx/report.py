@@ -212,6 +212,7 @@ def write_estimation(outdir: Path | str, res: Any, rf: Any, *, extra: Mapping[st
             "correlations": getattr(res, "correlations", None),
             "discretization": fp.disc.kind, "law": fp.scene.law,
             "discretization_check": getattr(res, "discretization_check", None),
+            "basis_check": getattr(res, "basis_check", None),
             "phi": res.phi, "rms_error": res.rms_error,
             "history": res.history, "timings": res.timings, "trials": res.trials,
             "surfaces": {"before": rf.surface_errors(None), "after": rf.surface_errors(res.x)},

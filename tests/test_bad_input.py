@@ -371,6 +371,8 @@ def test_no_refactor_budget_is_accepted(box_scene, box_mesh):
       "raw", "--force-basis", "polynomial"], ["force_basis", "variables"]),
     (["table1", "-o", "{out}", "--mode", "profiled", "--cases", "50"],
      ["mode = 'profiled'", "needs a force basis"]),
+    (["estimate", "{scene}", "-o", "{out}", "--synthetic-inward", "0.75", "--basis-check"],
+     ["basis_check", "needs a force basis", "nodal"]),
 ])
 def test_bad_options(capsys, shared_tmp, case, argv, needles):
     out = shared_tmp / "o"

@@ -64,7 +64,12 @@ def test_gradient_with_parameter_controls_taylor(box_mesh, box_scene, box_target
         scene.subdomains[0], dataclasses.replace(scene.subdomains[1], E=45.0, nu=0.35)))
     fp = ForwardProblem(scene, box_mesh, law=fibre_law,
                         parameters={"k_f": {"bottom": 4.0, "top": 0.0}})
-    rf = ReducedFunctional(fp, box_targets, parameters={"nu": ["top"], "k_f": ["bottom"]})
+    # the plain closest point at the open targets' rims: with their tangent skirts (the
+    # default) the sides' top corner vertex, on the box's symmetry plane, sits on the crease
+    # where the two sides' skirts meet (concave from inside the box), where Φ has a kink:
+    # the remainder fell to first order at that vertex (rate 1.39 at the smallest ε)
+    targets = {k: dataclasses.replace(t, rim="closest") for k, t in box_targets.items()}
+    rf = ReducedFunctional(fp, targets, parameters={"nu": ["top"], "k_f": ["bottom"]})
     assert rf.theta_names == ["nu[top]", "k_f[bottom]"]
     x = _start(rf)
     np.testing.assert_allclose(x[rf.theta_slice], [0.35, 4.0])

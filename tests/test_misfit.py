@@ -725,15 +725,16 @@ def _open_cap(rim: str = "plane", n: int = 12) -> TargetSurface:
 
 def test_beyond_an_open_targets_rim_only_the_normal_distance_counts():
     """On a flat open square, a point beyond an edge or a corner of its rim keeps only its
-    height (rim = "plane"), not the sideways distance to the rim ("closest"); inside the
-    rim both are the closest point; a closed target is not affected."""
+    height (rim = "plane": the tangent skirt), not the sideways distance to the rim
+    ("closest"); inside the rim both are the closest point; beyond the skirt (0.2 of the
+    square's diagonal) the distance is to the skirt's edge; a closed target has no skirt."""
     t = np.linspace(0.0, 1.0, 5)
     X, Y = np.meshgrid(t, t, indexing="ij")
     V = np.c_[X.ravel(), Y.ravel(), np.zeros(25)]
     k = (np.arange(4)[:, None] * 5 + np.arange(4)[None, :]).ravel()
     F = np.r_[np.c_[k, k + 5, k + 1], np.c_[k + 1, k + 5, k + 6]]
-    P = np.array([[1.3, 0.55, 0.2],     # beyond the edge x = 1
-                  [1.2, 1.3, -0.1],     # beyond the corner (1, 1)
+    P = np.array([[1.2, 0.55, 0.2],     # beyond the edge x = 1
+                  [1.1, 1.15, -0.1],    # beyond the corner (1, 1)
                   [0.4, 0.6, 0.3],      # over the inside
                   [1.0, 0.5, 0.25]])    # over the rim itself
     plane = TargetSurface(name="sq", vertices=V, triangles=F, closed=False)
@@ -742,7 +743,10 @@ def test_beyond_an_open_targets_rim_only_the_normal_distance_counts():
     assert np.allclose(d, [[0, 0, 0.2], [0, 0, -0.1], [0, 0, 0.3], [0, 0, 0.25]], atol=1e-14)
     assert np.array_equal(g, d)
     assert np.allclose(residuals(P, closest)[0],
-                       [[0.3, 0, 0.2], [0.2, 0.3, -0.1], [0, 0, 0.3], [0, 0, 0.25]], atol=1e-14)
+                       [[0.2, 0, 0.2], [0.1, 0.15, -0.1], [0, 0, 0.3], [0, 0, 0.25]], atol=1e-14)
+    w = 0.2 * np.sqrt(2.0)  # the skirt's width; its edge x = 1 + w beside the corner's
+    far = residuals(np.array([[1.0 + w + 0.3, 0.5, 0.1]]), plane)[0][0]
+    assert np.allclose(far, [0.3, 0.0, 0.1], atol=1e-12)
     nn = np.diag([0.0, 0.0, 1.0])
     assert np.allclose(residual_jacobian(P[:2], plane), nn, atol=1e-14)
     assert np.allclose(closest_point_jacobian(P[:2], plane), nn, atol=1e-14)
@@ -753,53 +757,42 @@ def test_beyond_an_open_targets_rim_only_the_normal_distance_counts():
                                                       [0, -1, 0], [0, 0, 1], [0, 0, -1.0]]),
                          triangles=np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4],
                                              [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]]))
-    Q = np.array([[1.3, 0.05, -0.04], [0.2, 0.3, 0.9]])
-    assert np.array_equal(residuals(Q, octa)[0], residuals(Q, dataclasses.replace(
-        octa, rim="closest"))[0])
+    assert octa._mesh()[1] is octa.triangles
     with pytest.raises(TargetError, match=r"target 'sq'.*rim = 'flat'.*plane.*closest"):
         TargetSurface(name="sq", vertices=V, triangles=F, closed=False, rim="flat")
 
 
 def test_rim_distance_is_continuous_and_its_gradient_is_the_distance_vector():
-    """On a curved open cap, from its convex side: along paths from under the cap to beyond
-    an edge and beyond a corner of the rim (through the corner's wedge) the distance vector
-    has no jump (the corner's wedge blends its two edges' normals); beyond a rim edge
-    ∂(½|d|²)/∂P by central differences is d itself, and ∂d/∂P is the rim triangle's
-    n nᵀ."""
+    """On a curved open cap: along paths from under or over the cap to beyond a rim edge
+    and through a rim corner the distance is continuous, and the misfit's gradient d is
+    its derivative there (central differences), on the skirt and in the corner between two
+    strips; the sideways part of the plain closest point's distance is gone."""
     cap = _open_cap()
     s = np.linspace(0.8, 1.3, 401)
-    for path in (np.c_[s, np.full_like(s, 0.43), np.full_like(s, -0.3)],
-                 np.c_[s, 0.9 + 0.5 * (s - 0.8), np.full_like(s, -0.2)]):
-        d, _ = residuals(path, cap)
-        assert np.any(np.abs(d[:, :2]).max(axis=1) > 1e-2)  # sideways parts: the curved rim
-        steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        assert np.linalg.norm(np.diff(d, axis=0), axis=1).max() < 2 * steps.max()
-    P = np.array([[1.25, 0.43, -0.3], [1.2, 0.21, -0.3], [0.47, -0.2, -0.1]])
+    # from the convex side, across a rim edge: the strip is in the rim triangle's plane,
+    # so the distance vector itself has no jump (Φ is C¹ there)
+    path = np.c_[s, np.full_like(s, 0.43), np.full_like(s, -0.3)]
+    d, _ = residuals(path, cap)
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert np.linalg.norm(np.diff(d, axis=0), axis=1).max() < 2 * steps.max()
+    # through a corner, or from the concave side, the distance (Φ) has no jump: the
+    # distance vector may, where two strips or the cap's own curvature meet concavely
+    for z in (-0.3, 0.6):
+        path = np.c_[s, -0.1 - 0.5 * (s - 0.8), np.full_like(s, z)]
+        dist = np.linalg.norm(residuals(path, cap)[0], axis=1)
+        assert np.abs(np.diff(dist)).max() < 1.01 * steps.max(), z
+    # beyond the edges y = 0 and x = 1 (from below and above), beyond the corner (1, 0)
+    P = np.array([[0.47, -0.2, -0.1], [0.5, -0.3, 0.3], [1.3, 0.5, 0.5],
+                  [1.2, -0.25, -0.2], [1.1, -0.4, 0.4]])
     d, g = residuals(P, cap)
+    assert np.array_equal(g, d)
     h = 1e-6
     for i in range(len(P)):
-        fd = np.zeros(3)
-        J = np.zeros((3, 3))
-        for k in range(3):
-            e = np.zeros(3)
-            e[k] = h
-            dp, dm = residuals(P[i:i + 1] + e, cap)[0][0], residuals(P[i:i + 1] - e, cap)[0][0]
-            fd[k] = (0.5 * dp @ dp - 0.5 * dm @ dm) / (2 * h)
-            J[:, k] = (dp - dm) / (2 * h)
+        fd = np.array([(0.5 * np.sum(residuals(P[i:i + 1] + e, cap)[0] ** 2)
+                        - 0.5 * np.sum(residuals(P[i:i + 1] - e, cap)[0] ** 2)) / (2 * h)
+                       for e in h * np.eye(3)])
         assert np.allclose(fd, g[i], atol=1e-8), (i, fd, g[i])
         m = d[i] / np.linalg.norm(d[i])
         assert abs(m[2]) < 0.999  # a normal of the curved rim, not the z axis
-        assert np.allclose(J, np.outer(m, m), atol=1e-6), (i, J)
-        assert np.allclose(closest_point_jacobian(P[i:i + 1], cap)[0], np.outer(m, m),
-                           atol=1e-12)
-        assert np.allclose(residual_jacobian(P[i:i + 1], cap)[0], np.outer(m, m), atol=1e-12)
-    # beyond the corner (1, 0), in its wedge (two triangles meet there): the normal turns
-    # with P, and the gradient has the turning's term
-    Q = np.array([[1.2, -0.25, -0.2], [1.1, -0.4, -0.4]])
-    dq, gq = residuals(Q, cap)
-    for i in range(len(Q)):
-        fd = np.array([(0.5 * np.sum(residuals(Q[i:i + 1] + e, cap)[0] ** 2)
-                        - 0.5 * np.sum(residuals(Q[i:i + 1] - e, cap)[0] ** 2)) / (2 * h)
-                       for e in h * np.eye(3)])
-        assert np.allclose(fd, gq[i], atol=1e-8), (i, fd, gq[i], dq[i])
-    assert np.linalg.norm(gq - dq, axis=1).max() > 1e-3
+        plain = residuals(P[i:i + 1], dataclasses.replace(cap, rim="closest"))[0][0]
+        assert np.linalg.norm(d[i]) < np.linalg.norm(plain) - 1e-3  # the sideways part gone

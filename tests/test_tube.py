@@ -21,7 +21,7 @@ from femreg_fenicsx import ForwardProblem, SceneError
 from femreg_fenicsx import mesh as meshmod
 from femreg_fenicsx.exceptions import FemregError
 from femreg_fenicsx.experiments import synthetic_targets, tube_forces
-from femreg_fenicsx.optimizer import EstimateOptions, estimate
+from femreg_fenicsx.optimizer import BASIS_CHECK_STDS, EstimateOptions, estimate
 from femreg_fenicsx.reduced import ReducedFunctional
 from test_benchmark_scenes import all_tags, facet_area, mesh_volume, tagged_facets
 
@@ -155,3 +155,17 @@ def test_pinch_determines_the_core_with_a_surface_basis(tube_md):
     assert res.reason == "converged" and not res.warnings, (res.reason, res.warnings)
     assert abs(res.E["core"] / 100.0 - 1.0) < 0.04, res.E
     rf.fp.destroy()
+
+
+def test_bent_tube_fails_its_basis_check(tube_md):
+    """Bent as a beam, the tube's surfaces do not determine the core's E: exact targets
+    from E 200, polynomial degree 4, end at 101.9 (std 5 %); degree 6 from there moves it
+    to 61.4, 9.4 standard deviations (h 0.6, 0.5.2), and the result says so."""
+    rf = _tube_rf(tube_md, (0.015, 0.0), 200.0)
+    res = estimate(rf, EstimateOptions(force_basis="polynomial", max_iterations=1500,
+                                       basis_check=True))
+    rf.fp.destroy()
+    bc = res.basis_check
+    assert bc["in_std"]["core"] > BASIS_CHECK_STDS, bc
+    assert any("richer force basis polynomial d=6" in w for w in res.warnings), res.warnings
+    assert not res.trusted

@@ -112,8 +112,8 @@ def test_noisy_open_targets_are_not_biased_by_their_rims(box_mesh):
     targets are open (the top face and the interface end at the sides). With the plain
     closest point (rim = "closest") the ragged rims pull the moving rims inwards and E
     comes out 31 % low on average (ln −0.38, the scatter 0.13: every seed low); with the
-    rim's tangent plane (the default) the mean is within 0.2 in ln E and the reported std
-    matches the scatter (measured: −0.09 ± 0.04, scatter 0.15 against stds of 0.14)."""
+    rims' tangent skirts (the default) the mean is within 0.2 in ln E and the reported std
+    matches the scatter (measured: −0.10 ± 0.04, scatter 0.14 against stds of 0.14)."""
     import dataclasses
 
     from femreg_fenicsx.experiments import synthetic_targets

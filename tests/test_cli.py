@@ -135,6 +135,26 @@ def test_mesh_command(shared_tmp, capsys):
     assert main(["mesh", str(REPO / "meshes" / "spheres.toml"), "-o", str(msh)]) == 2
 
 
+def test_estimate_with_a_basis_check(shared_tmp):
+    """estimate --basis-check with the polynomial basis: the re-estimate with degree 6 from
+    the answer is in result.json (measured 1.2 standard deviations on Table 1's case 150 at
+    h 0.8: below the warning's 3), and the run is trusted (exit 0)."""
+    scene = meshmod.two_spheres_scene(mesh_size=0.8)
+    path = shared_tmp / "spheres08_bc.toml"
+    if COMM.rank == 0:
+        scene.to_toml(path)
+    COMM.Barrier()
+    out = shared_tmp / "est_basis_check"
+    rc = main(["estimate", str(path), "-o", str(out), "--synthetic-inward", "0.75",
+               "--true-E", "inner=150", "--force-basis", "polynomial", "--basis-check",
+               "--overwrite"])
+    data = json.loads((out / "result.json").read_text())
+    assert rc == 0, data["warnings"]
+    bc = data["basis_check"]
+    assert bc["basis"] == "polynomial d=4" and bc["richer"] == "polynomial d=6", bc
+    assert bc["in_std"]["inner"] < 3.0 and abs(bc["E"]["inner"] / 150.0 - 1) < 1e-3, bc
+
+
 def test_estimate_with_a_discretization_check(shared_tmp):
     """estimate --discretization-check auto: P1 on the same-mesh synthetic targets recovers
     E = 150 (inverse crime) and the re-estimate on P2 reports how far the element moves it

@@ -214,7 +214,9 @@ class TargetSurface:
     def _kept_mesh(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         cache = self._kept()
         if "mesh" not in cache:
-            skirt = tangent_skirt(self.vertices, self.triangles) if self.rim == "plane" else None
+            # a target built closed has no rim (checked in __post_init__): no edge count
+            skirt = (tangent_skirt(self.vertices, self.triangles)
+                     if self.rim == "plane" and not self.closed else None)
             if skirt is None:
                 cache["mesh"] = (self.vertices, self.triangles, None)
             else:

@@ -2083,9 +2083,10 @@ def basis_warnings(check: dict[str, Any] | None) -> list[str]:
         n = check["in_std"].get(name)
         big = n > BASIS_CHECK_STDS if n is not None else abs(ch) > math.log1p(BASIS_CHECK_WARN)
         if big:
-            by = f"{n:.1f} standard deviations" if n is not None else f"{100 * ch:+.2g} %"
+            by = (f", {n:.1f} standard deviations" if n is not None
+                  else f", over {100 * BASIS_CHECK_WARN:g} % with no standard deviation")
             out.append(f"E[{name}] moves from {check['E'][name] / math.exp(ch):.6g} to "
-                       f"{check['E'][name]:.6g} ({100 * math.expm1(ch):+.2g} %, {by}) with the "
+                       f"{check['E'][name]:.6g} ({100 * math.expm1(ch):+.2g} %{by}) with the "
                        f"richer force basis {check['richer']}: the basis, not the data, "
                        "decides E (a model error its standard deviation does not contain)")
     return out

@@ -135,15 +135,19 @@ def test_mesh_command(shared_tmp, capsys):
     assert main(["mesh", str(REPO / "meshes" / "spheres.toml"), "-o", str(msh)]) == 2
 
 
+def _spheres_scene_file(path):
+    """The two-sphere scene at mesh size 0.8 written to ``path`` on rank 0. Collective."""
+    if COMM.rank == 0:
+        meshmod.two_spheres_scene(mesh_size=0.8).to_toml(path)
+    COMM.Barrier()
+    return path
+
+
 def test_estimate_with_a_basis_check(shared_tmp):
     """estimate --basis-check with the polynomial basis: the re-estimate with degree 6 from
     the answer is in result.json (measured 1.2 standard deviations on Table 1's case 150 at
     h 0.8: below the warning's 3), and the run is trusted (exit 0)."""
-    scene = meshmod.two_spheres_scene(mesh_size=0.8)
-    path = shared_tmp / "spheres08_bc.toml"
-    if COMM.rank == 0:
-        scene.to_toml(path)
-    COMM.Barrier()
+    path = _spheres_scene_file(shared_tmp / "spheres08_bc.toml")
     out = shared_tmp / "est_basis_check"
     rc = main(["estimate", str(path), "-o", str(out), "--synthetic-inward", "0.75",
                "--true-E", "inner=150", "--force-basis", "polynomial", "--basis-check",
@@ -159,11 +163,7 @@ def test_estimate_with_a_discretization_check(shared_tmp):
     """estimate --discretization-check auto: P1 on the same-mesh synthetic targets recovers
     E = 150 (inverse crime) and the re-estimate on P2 reports how far the element moves it
     (measured −3.2 % at mesh size 0.8); result.json records the element and the check."""
-    scene = meshmod.two_spheres_scene(mesh_size=0.8)
-    path = shared_tmp / "spheres08.toml"
-    if COMM.rank == 0:
-        scene.to_toml(path)
-    COMM.Barrier()
+    path = _spheres_scene_file(shared_tmp / "spheres08.toml")
     out = shared_tmp / "est_check"
     rc = main(["estimate", str(path), "-o", str(out), "--synthetic-inward", "0.75",
                "--true-E", "inner=150", "--discretization-check", "auto", "--overwrite"])

@@ -388,8 +388,9 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             if comm.rank == 0 and not state.is_file():
                 raise FemregError(f"--resume: checkpoint {str(state)!r} is not a file"
                                   if state.exists() else f"--resume: no checkpoint {str(state)!r}")
-    targets = {name: TargetSurface.from_file(path, name).denoised(args.denoise_targets)
-               .smoothed(smooth) for name, path in files.items()}
+    # read open or closed: ReducedFunctional refuses an open target of a closed moving surface
+    targets = {name: TargetSurface.from_file(path, name, closed=False)
+               .denoised(args.denoise_targets).smoothed(smooth) for name, path in files.items()}
     if args.target_labels:
         targets = _label_targets(args, scene, labels, smooth)
         if args.target_from != "distance-map":
@@ -429,8 +430,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             _say("images: the displacement on the image grid, the warped image, overlays ...")
             products = image_products(out, rf, res.x, labels=labels, organ=organ, **images)
         write_estimation(out, res, rf, extra={
-            "options": dataclasses.asdict(opts), "images": products,
-            "targets": {name: getattr(t, "source", type(t).__name__) for name, t in targets.items()}})
+            "options": dataclasses.asdict(opts), "images": products})
     _say(f"{res.reason} after {res.iterations} iterations: Φ = {res.phi:.4e}, RMS surface "
          f"distance {res.rms_error:.4e}")
     _say(_surface_table(rf, res))
@@ -872,7 +872,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("scene", help="scene TOML file")
     e.add_argument("-o", "--output", required=True, help="output directory")
     e.add_argument("--target", action="append", metavar="NAME=FILE",
-                   help="target surface file (STL/PLY/OBJ/VTK) of a moving surface")
+                   help="target surface file (STL/PLY/OBJ/VTK) of a moving surface: closed "
+                        "where the moving surface is closed, and may be open (a cut surface) "
+                        "where it is open (e.g. a box face; see --target-rim)")
     e.add_argument("--synthetic-inward", type=_finite, metavar="D",
                    help="make targets by an inward displacement D on the force boundaries")
     e.add_argument("--true-E", action="append", metavar="NAME=VALUE",

@@ -35,7 +35,8 @@ from scipy.spatial import cKDTree
 from femreg_fenicsx.exceptions import TargetError
 
 __all__ = ["AnalyticSphere", "DistanceMap", "TargetSurface", "check_target_placement",
-           "check_targets", "closest_point_backend", "closest_points", "jet_denoise",
+           "check_targets", "closest_point_backend", "closest_points", "describe_target",
+           "jet_denoise",
            "point_triangle_closest", "residual_jacobian", "residuals", "self_intersections",
            "sphere_target", "tangent_skirt", "target_from_displacement"]
 
@@ -149,8 +150,7 @@ class TargetSurface:
         if len(bad):
             raise TargetError(f"{where}: {len(bad)} degenerate triangle(s) (zero area), "
                               f"first {bad[:5].tolist()}")
-        edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-        _, counts = np.unique(edges, axis=0, return_counts=True)
+        counts = _edge_counts(F)
         n_open = int(np.sum(counts == 1))
         n_multi = int(np.sum(counts > 2))
         if n_multi or (self.closed and n_open):
@@ -226,9 +226,12 @@ class TargetSurface:
         return cache["mesh"]
 
     @classmethod
-    def from_file(cls, path: Path | str, name: str) -> TargetSurface:
+    def from_file(cls, path: Path | str, name: str, *, closed: bool = True,
+                  rim: str = "plane") -> TargetSurface:
         """Read a triangle surface (STL, PLY, OBJ, VTK, …) with meshio; duplicate vertices
-        (as in STL) are merged."""
+        (as in STL) are merged. ``closed`` and ``rim`` as in the class: an open surface
+        (``closed=False``) is the target of an open moving surface only, which
+        :func:`check_target_placement` enforces."""
         import meshio  # noqa: PLC0415
 
         path = Path(path)
@@ -243,7 +246,7 @@ class TargetSurface:
             raise TargetError(f"target {name!r}: {str(path)!r} has no triangles "
                               f"(cell types {[c.type for c in m.cells]})")
         V, F = _merge_duplicates(np.asarray(m.points, dtype=float)[:, :3], np.concatenate(tris))
-        return cls(name=name, vertices=V, triangles=F, source=str(path))
+        return cls(name=name, vertices=V, triangles=F, source=str(path), closed=closed, rim=rim)
 
     def smoothed(self, levels: int = 2) -> TargetSurface:
         """This surface refined onto its PN-triangle patches (see :func:`pn_refine`)."""
@@ -294,9 +297,7 @@ def _check_closed(F: np.ndarray) -> None:
     one-sided at the boundary and has too few neighbours at its corners (a box's top face).
     (Sharp edges of closed surfaces are not detected: on noisy targets facets meet at large
     angles everywhere; a quadric rounds real creases off.)"""
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(E, axis=0, return_counts=True)
-    n_open = int(np.sum(counts == 1))
+    n_open = _rim_edge_count(F)
     if n_open:
         raise TargetError(
             f"jet_denoise: the surface is open ({n_open} boundary edges): the quadric fit is "
@@ -753,10 +754,8 @@ def target_from_displacement(name: str, coords: np.ndarray, triangles: np.ndarra
     """The deformed surface (coords + displacement) with the same triangles; open when the
     moving surface itself is open (e.g. a face of a box)."""
     F = np.asarray(triangles)
-    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
     return TargetSurface(name=name, vertices=np.asarray(coords) + np.asarray(displacement),
-                         triangles=F, source="forward run", closed=bool(np.all(counts == 2)))
+                         triangles=F, source="forward run", closed=_is_closed(F))
 
 
 # --- exact closest points ---------------------------------------------------------------------
@@ -1179,11 +1178,40 @@ def self_intersections(V: np.ndarray, F: np.ndarray, limit: int = 10) -> list[tu
     return [(int(i[n]), int(j[n])) for n in k]
 
 
+def describe_target(t: Target) -> dict[str, object]:
+    """What a result records of a target: its kind and source; for triangles their counts,
+    whether the surface is open, the rim mode that applied (open surfaces only) and the
+    denoising's noise estimate; for an analytic sphere its radius and centre; for a
+    distance map its grid."""
+    if isinstance(t, TargetSurface):
+        n_rim = 0 if t.closed else _rim_edge_count(t.triangles)
+        return {"kind": "triangles", "source": t.source, "vertices": len(t.vertices),
+                "triangles": len(t.triangles), "open": bool(n_rim), "rim_edges": n_rim,
+                "rim": t.rim if n_rim else None, "noise": t.noise}
+    if isinstance(t, AnalyticSphere):
+        return {"kind": "analytic sphere", "source": t.source, "radius": t.radius,
+                "center": list(t.center)}
+    if isinstance(t, DistanceMap):
+        return {"kind": "distance map", "shape": list(t.values.shape[:3]),
+                "spacing": np.asarray(t.spacing, dtype=float).tolist(),
+                "origin": np.asarray(t.origin, dtype=float).tolist()}
+    raise TargetError(f"describe_target: {type(t).__name__} is not a target")
+
+
+def _edge_counts(F: np.ndarray) -> np.ndarray:
+    """How many of the triangles share each of their distinct edges."""
+    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    return np.unique(E, axis=0, return_counts=True)[1]
+
+
 def _is_closed(F: np.ndarray) -> bool:
     """Whether every edge of the triangles is shared by exactly two of them."""
-    E = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(E, axis=0, return_counts=True)
-    return bool(np.all(counts == 2))
+    return bool(np.all(_edge_counts(F) == 2))
+
+
+def _rim_edge_count(F: np.ndarray) -> int:
+    """How many edges only one of the triangles has (an open surface's rim)."""
+    return int(np.sum(_edge_counts(F) == 1))
 
 
 def _area(V: np.ndarray, F: np.ndarray) -> float:
@@ -1201,8 +1229,9 @@ DISTANCE_LIMIT = 0.5
 def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]],
                            targets: Mapping[str, Target]) -> None:
     """Refuse targets that cannot be the deformed moving surfaces they are matched with, with
-    the numbers that show it: a target that intersects itself, an area more than ``AREA_RATIO_LIMIT`` times larger or smaller
-    (wrong units: cm against mm is 100×; closed surfaces only), an RMS distance from the
+    the numbers that show it: an open target of a closed moving surface (a hole in the
+    segmentation), a target that intersects itself, an area more than ``AREA_RATIO_LIMIT``
+    times larger or smaller (wrong units: cm against mm is 100×; closed surfaces only), an RMS distance from the
     surface's vertices larger than ``DISTANCE_LIMIT`` of the surface's size (bounding-box
     diagonal: another coordinate frame or unit, another surface's target), or two surfaces
     each at least twice as close to the other's target as to their own (swapped names).
@@ -1230,11 +1259,18 @@ def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]]
 
     for name, t in exact.items():
         X, T = surfaces[name]
+        n_rim = (_rim_edge_count(t.triangles) if isinstance(t, TargetSurface) and not t.closed
+                 else 0)
+        if n_rim and _is_closed(T):
+            raise TargetError(
+                f"target {name!r} ({t.source}) is open ({n_rim} boundary edges) but its moving "
+                f"surface {name!r} is closed: expected a closed surface (a hole or a cut in "
+                "the segmentation?)")
         a_s = _area(X, T)
         a_t = t.area if isinstance(t, AnalyticSphere) else _area(t.vertices, t.triangles)
         ratio = a_t / a_s if a_s > 0 else np.inf
         # areas compare only when both are closed (an open face's target may be cut larger)
-        if t.closed and _is_closed(T) and not (1 / AREA_RATIO_LIMIT <= ratio <= AREA_RATIO_LIMIT):
+        if not n_rim and _is_closed(T) and not (1 / AREA_RATIO_LIMIT <= ratio <= AREA_RATIO_LIMIT):
             raise TargetError(
                 f"target {name!r}: its area {a_t:.4g} is {ratio:.3g} times that of the moving "
                 f"surface {name!r} ({a_s:.4g}); expected within 1/{AREA_RATIO_LIMIT:g} … "

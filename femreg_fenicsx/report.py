@@ -198,6 +198,7 @@ def _convergence_plot(path: Path | str, history: list[dict[str, Any]]) -> None:
 def write_estimation(outdir: Path | str, res: Any, rf: Any, *, extra: Mapping[str, Any] | None = None) -> None:
     """result.json, displacement.xdmf and convergence.png of an estimation. Collective."""
     from femreg_fenicsx import compat  # noqa: PLC0415
+    from femreg_fenicsx.misfit import describe_target  # noqa: PLC0415
 
     outdir = Path(outdir)
     fp = rf.fp
@@ -216,6 +217,7 @@ def write_estimation(outdir: Path | str, res: Any, rf: Any, *, extra: Mapping[st
             "phi": res.phi, "rms_error": res.rms_error,
             "history": res.history, "timings": res.timings, "trials": res.trials,
             "surfaces": {"before": rf.surface_errors(None), "after": rf.surface_errors(res.x)},
+            "targets": {name: describe_target(t) for name, t in rf.targets.items()},
             "dofs": fp.dofs, "ranks": fp.comm.size, "dolfinx_version": compat.DOLFINX_VERSION,
             "treatment": fp.treatment, "control_layout": rf.layout(with_node_ids=False),
             "forces": {"node_ids": rf.force_node_ids, "values": res.x[rf.F_slice].reshape(-1, 3)},

@@ -267,6 +267,20 @@ def test_target_in_wrong_units(capsys, shared_tmp, case):
     assert not (shared_tmp / "o").exists()
 
 
+def test_target_with_a_hole(capsys, shared_tmp, case):
+    """An open target file is read as open (the target of an open moving surface may be),
+    and refused for a closed moving surface, naming the file and the count of rim edges."""
+    t = case["targets"]["outer_surface"]
+    holed = TargetSurface(name="outer_surface", vertices=t.vertices, triangles=t.triangles[1:],
+                          closed=False)
+    path = shared_tmp / "outer_holed.stl"
+    on_rank0(lambda: holed.write(path))
+    files = dict(case["files"], outer_surface=path)
+    refused(capsys, estimate_args(case, shared_tmp / "o", files=files), str(path),
+            "is open (3 boundary edges) but its moving surface 'outer_surface' is closed")
+    assert not (shared_tmp / "o").exists()
+
+
 def test_tiny_target_far_away(capsys, shared_tmp, case):
     bad = _target_file(case, shared_tmp, "inner_surface", lambda V: 0.5 * V + 100.0)
     files = dict(case["files"], inner_surface=bad)

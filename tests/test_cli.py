@@ -182,3 +182,39 @@ def test_estimate_with_a_discretization_check(shared_tmp):
     for name in ("inner_surface", "outer_surface"):
         assert after[name]["rms"] < 1e-3 * before[name]["rms"], (name, before, after)
         assert after[name]["vertices"] == before[name]["vertices"] > 0
+
+
+def test_estimate_with_open_target_files(shared_tmp):
+    """The layered box's top face and interface are open surfaces: their targets, read from
+    files, are taken as open (the rim mode of ``--target-rim`` applies to them), result.json
+    records each target's source, that it is open and the rim mode, and E comes back from
+    these same-mesh targets of a uniform top pressure (true 30, from 20; polynomial basis:
+    the pressure's force-node displacements are not in it exactly: measured −0.3 %, mesh
+    size 0.5)."""
+    from femreg_fenicsx.experiments import synthetic_targets  # noqa: PLC0415
+
+    scene = meshmod.layered_box_scene(E_top=20.0, mesh_size=0.5)
+    path = shared_tmp / "box05.toml"
+    if COMM.rank == 0:
+        scene.to_toml(path)
+    md = meshmod.for_scene(scene, COMM)
+    targets = synthetic_targets(scene, md, E_true={"top": 30.0}, pressure=1.0)
+    files = {name: shared_tmp / f"box05_{name}.stl" for name in targets}
+    if COMM.rank == 0:
+        for name, t in targets.items():
+            assert not t.closed, name
+            t.write(files[name])
+    COMM.Barrier()
+    out = shared_tmp / "est_open"
+    argv = ["estimate", str(path), "-o", str(out), "--force-basis", "polynomial",
+            "--target-rim", "closest", "--overwrite"]
+    for name, f in files.items():
+        argv += ["--target", f"{name}={f}"]
+    rc = main(argv)
+    data = json.loads((out / "result.json").read_text())
+    assert rc == 0, data["warnings"]
+    for name, f in files.items():
+        rec = data["targets"][name]
+        assert rec["source"] == str(f) and rec["kind"] == "triangles", rec
+        assert rec["open"] and rec["rim_edges"] > 0 and rec["rim"] == "closest", rec
+    assert abs(data["E"]["top"] / 30.0 - 1) < 0.02, data["E"]

@@ -532,6 +532,10 @@ def test_from_file_errors(tmp_path):
     with pytest.raises(TargetError, match="not closed") as err:
         TargetSurface.from_file(path, "s")
     assert str(path) in str(err.value)  # names the file
+    opened = TargetSurface.from_file(path, "s", closed=False, rim="closest")
+    assert not opened.closed and opened.rim == "closest" and len(opened.triangles) == len(F)
+    with pytest.raises(TargetError, match="rim = 'flat'"):
+        TargetSurface.from_file(path, "s", closed=False, rim="flat")
     bad = tmp_path / "garbage.stl"
     bad.write_text("this is not a mesh\n")
     with pytest.raises(TargetError, match="garbage.stl"):

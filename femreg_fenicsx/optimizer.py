@@ -1210,6 +1210,7 @@ def estimate(rf: ReducedFunctional, options: EstimateOptions | None = None, *,
     warnings += no_sigma
     if prof is not None and lnE_std is not None:
         warnings += valley_warnings(rf, prof, lnE_std, opts.lnE_step_tol)
+    warnings += fit_warnings(rf, prof, ev.phi, sigma, opts.lnE_step_tol)
     if start_spread is not None:
         warnings += start_warnings(rf, start_spread, lnE_std, opts.lnE_step_tol, sigma)
     check = None
@@ -1312,6 +1313,43 @@ def start_warnings(rf: ReducedFunctional, spread: dict[str, Any],
                    f"{100 * d:.2g} % apart")
                 + f": the misfit has several minima in E, or a flat valley (the lower phi, "
                 f"run {spread['reported']}, is reported)")
+    return out
+
+
+#: the profiled mode's inner force fit is ambiguous at the answer when a refit ends this
+#: far from the run's own: 2 |ΔΦ| / σ² above it, i.e. the ln E interval over which the
+#: profiled misfit rises by |ΔΦ| is wider than ± 2 standard deviations
+FIT_AMBIGUITY = 4.0
+
+
+def fit_warnings(rf: ReducedFunctional, prof: ProfiledLnE | None, phi: float,
+                 sigma: float | None, tol: float) -> list[str]:
+    """The profiled mode's answer when its inner force fit is ambiguous. Refitted at the
+    answer's E from zero and from perturbed coefficients, the fit ends at a misfit
+    (:attr:`ProfiledLnE.refit_phi`) |ΔΦ| from the run's warm-started one: which local
+    minimum the path carried decides the profiled misfit by |ΔΦ|, so ln E is determined
+    only to about δ = √(2 |ΔΦ| (H⁻¹)_jj), the half-width over which the profiled misfit
+    rises by |ΔΦ|. Warned when 2 |ΔΦ| / σ² > :data:`FIT_AMBIGUITY` (δ above two standard
+    deviations) and δ > 100 ``tol`` (0.1 % by default: on exact targets the stds are
+    tiny and a fit's last digits would count). Measured on the layered box with noisy open
+    targets: from E 10 and 60 the same seed ended up to 0.78 apart in ln E with stds of
+    0.07–0.14, and profiled Φ scanned over E jumps by 20 σ² between the fits' branches;
+    20 of 32 such runs are flagged. Not collective."""
+    if prof is None or prof.refit_phi is None or not sigma:
+        return []
+    dphi = abs(prof.refit_phi - phi)
+    ratio = 2.0 * dphi / sigma**2
+    out = []
+    for name, ic in zip(rf.E_names, prof.inverse_curvature):
+        delta = math.sqrt(2.0 * dphi * max(float(ic), 0.0))
+        if ratio > FIT_AMBIGUITY and delta > 100.0 * tol:
+            out.append(
+                f"E[{name}] is not determined to its standard deviation: the force fit at the "
+                f"answer is ambiguous (refitted from other coefficients it ends at phi "
+                f"{prof.refit_phi:.6e} against the run's {phi:.6e}, 2 dphi / sigma^2 = "
+                f"{ratio:.3g}), so the profiled misfit depends on the fit's path and ln E "
+                f"only to about {delta:.2g} ({delta / (sigma * math.sqrt(max(float(ic), 1e-300))):.2g} "
+                "standard deviations); use mode = 'joint', which fits E and the forces together")
     return out
 
 

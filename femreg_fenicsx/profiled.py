@@ -62,6 +62,14 @@ MAX_RESTARTS = 3
 #: ... when the refit lowers Φ by more than this fraction (a smaller gain is the fit's
 #: rounding: with 1e-9 a resumed Table 1 run on 0.11 took 11 more iterations to the same E)
 RESTART_GAIN = 1e-3
+#: at the answer, the inner fit is redone from zero coefficients and from this many
+#: perturbations of the run's own, each coefficient scaled by 1 + REFIT_SPREAD ξ (ξ standard
+#: normal, seeded): the farthest misfit is :attr:`ProfiledLnE.refit_phi` (see
+#: :func:`~femreg_fenicsx.optimizer.fit_warnings`). Measured on the layered box with noisy
+#: open targets (16 seeds, from E 10 and 60): the zero refit alone flagged 17 of 32 runs,
+#: with the perturbed ones 20
+REFIT_PERTURBED = 4
+REFIT_SPREAD = 0.3
 #: rejected outer steps in a row before the run gives up ("no descent direction")
 MAX_REJECTIONS = 12
 
@@ -81,6 +89,8 @@ class _Point:
     #: and their displacement u (n, 3)
     columns: np.ndarray
     u: np.ndarray
+    #: the inner fit's coefficients [a, c] (global: the same on every rank)
+    y: np.ndarray
 
     @property
     def n_z(self) -> int:
@@ -278,7 +288,7 @@ class _Profile:
             log.warning("profiled mode: Phi of the fitted controls %.9e differs from the "
                         "fit's %.9e", ev.phi, phi)
         return _Point(z=z.copy(), x=x, phi=float(ev.phi), H=H, g=g, inner_iterations=its,
-                      columns=cols, u=U @ y)
+                      columns=cols, u=U @ y, y=y.copy())
 
     def reported(self, point: _Point) -> _Point:
         """``point`` with its Gauss–Newton model on the distance's gradient m mᵀ
@@ -445,4 +455,16 @@ def run(rf: ReducedFunctional, opts: Any, x: np.ndarray, basis: np.ndarray, E_mi
                 reason = "no descent direction"
                 break
             mu = max(4.0 * mu, 1e-3)
-    return point.x, reason, profiled_lnE_of(prof.reported(point), rf, prof.s_theta)
+    # the inner fit at the answer once more, from zero coefficients and from perturbed
+    # ones: fits that end elsewhere show how far the inner fit's local minima are apart
+    # here (no solve: the columns are the final point's; the same on every rank)
+    U = point.columns[:, :, point.n_z:]
+    refit_phi = prof._fit(U, None)[1]
+    rng = np.random.default_rng(0)
+    for _ in range(REFIT_PERTURBED):
+        y0 = point.y * (1.0 + REFIT_SPREAD * rng.standard_normal(point.y.size))
+        phi_k = prof._fit(U, y0)[1]
+        if abs(phi_k - point.phi) > abs(refit_phi - point.phi):
+            refit_phi = phi_k
+    return point.x, reason, dataclasses.replace(
+        profiled_lnE_of(prof.reported(point), rf, prof.s_theta), refit_phi=float(refit_phi))

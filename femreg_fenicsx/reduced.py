@@ -141,6 +141,10 @@ class ProfiledLnE:
     nodal: bool = False
     #: nodal forces: the residual standard deviation the force prior's weight used
     sigma: float | None = None
+    #: the profiled mode: Φ of the inner force fit at the final E started from zero
+    #: coefficients (the run's own fit is warm-started along its path), for
+    #: :func:`~femreg_fenicsx.optimizer.fit_warnings`; None elsewhere
+    refit_phi: float | None = None
 
     def std(self, sigma: float) -> np.ndarray:
         """Linearized standard deviation of ln E for residuals of standard deviation σ."""

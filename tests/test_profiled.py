@@ -160,6 +160,35 @@ def test_profiled_mode_recovers_table1_cases(md, case):
     rf.fp.destroy()
 
 
+def test_an_ambiguous_force_fit_is_not_reported_as_trusted(box_mesh):
+    """The layered box with noisy open targets (σ 0.01, PN-smoothed): the inner force fits
+    have many local minima (the top face's free sideways motion over the noise), and the
+    profiled answers depend on the start by several stds. Refitted at the answer from
+    zero and from perturbed coefficients, the fit ends far from the run's own, and the
+    result says so (measured, from E 10: 2ΔΦ/σ² = 35, 31 and 62 for seeds 12, 14, 16 —
+    their answers 0.10, −0.19 and −0.39 in ln E, from 60 0.04, +0.24 and +0.12). Then the
+    rule's two thresholds on made-up numbers."""
+    scene = meshmod.layered_box_scene(mesh_size=0.5)
+    for seed in (12, 14, 16):
+        targets = synthetic_targets(scene, box_mesh, E_true={"top": 30.0}, pressure=1.0,
+                                    noise=0.01, seed=seed, smooth=2)
+        rf = ReducedFunctional(ForwardProblem(scene.with_E({"top": 10.0}), box_mesh), targets)
+        res = estimate(rf, EstimateOptions(mode="profiled", force_basis="polynomial",
+                                           check_start=False, noise_fraction=0.1))
+        found = [w for w in res.warnings if "force fit at the answer is ambiguous" in w]
+        assert res.reason == "converged" and found, (seed, res.E, res.warnings)
+        assert "E[top] is not determined to its standard deviation" in found[0]
+        rf.fp.destroy()
+    prof = optimizer.ProfiledLnE(step=np.zeros(1), inverse_curvature=np.array([0.25]),
+                                 hessian=np.eye(2), gradient=np.zeros(2), jtr=np.zeros(2),
+                                 refit_phi=1.0 + 1.9e-4)
+    # 2ΔΦ/σ² = 3.8 at σ = 0.01: not above the threshold; 4.4 above it
+    assert optimizer.fit_warnings(rf, prof, 1.0, 0.01, 1e-5) == []
+    assert len(optimizer.fit_warnings(rf, prof, 1.0 - 3e-5, 0.01, 1e-5)) == 1
+    # δ = √(2ΔΦ (H⁻¹)_jj) = 0.0105: below a tolerance floor of 100 × 1e-3
+    assert optimizer.fit_warnings(rf, prof, 1.0 - 3e-5, 0.01, 1e-3) == []
+
+
 @pytest.mark.serial
 @pytest.mark.parametrize("kill_at", [2, 7])
 def test_profiled_resume_ends_where_the_uninterrupted_run_does(md, shared_tmp, kill_at):

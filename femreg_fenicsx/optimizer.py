@@ -1333,7 +1333,7 @@ def fit_warnings(rf: ReducedFunctional, prof: ProfiledLnE | None, phi: float,
     deviations) and δ > 100 ``tol`` (0.1 % by default: on exact targets the stds are
     tiny and a fit's last digits would count). Measured on the layered box with noisy open
     targets: from E 10 and 60 the same seed ended up to 0.78 apart in ln E with stds of
-    0.07–0.14, and profiled Φ scanned over E jumps by 20 σ² between the fits' branches;
+    0.07–0.14, and profiled Φ scanned over E differs by up to 26 σ² between the fits' branches;
     20 of 32 such runs are flagged. Not collective."""
     if prof is None or prof.refit_phi is None or not sigma:
         return []

@@ -401,7 +401,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     if args.synthetic_inward is not None:
         scene.with_E(true_E)  # validates the names
         targets = synthetic_targets(scene, md, E_true=true_E, inward=args.synthetic_inward,
-                                    denoise=args.denoise_targets, smooth=smooth)
+                                    denoise=args.denoise_targets, smooth=smooth,
+                                    solver=args.solver)
     targets = {n: dataclasses.replace(t, rim=args.target_rim)
                if isinstance(t, TargetSurface) and t.rim != args.target_rim else t
                for n, t in targets.items()}

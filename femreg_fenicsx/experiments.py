@@ -109,7 +109,7 @@ def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, 
                       inward: float | None = None, pressure: float | None = None,
                       tube: tuple[float, float] | None = None,
                       noise: float = 0.0, seed: int = 0, denoise: float = 0.0,
-                      smooth: int = 0) -> dict[str, TargetSurface]:
+                      smooth: int = 0, solver: str = "mumps") -> dict[str, TargetSurface]:
     """Targets from a forward run with the true E: the deformed moving surfaces.
 
     The load is an inward radial displacement of ``inward`` on the force boundaries (the
@@ -120,13 +120,15 @@ def synthetic_targets(scene: Scene, meshdata: MeshData, *, E_true: Mapping[str, 
     ``denoise``: radius of the local quadric fit that then denoises each target (see
     :meth:`TargetSurface.denoised`; 0: none). ``smooth``: refine each target onto its
     PN-triangle patches this many levels (removes the facet bias of targets from another
-    mesh, see :meth:`TargetSurface.smoothed`).
+    mesh, see :meth:`TargetSurface.smoothed`). ``solver``: of the forward run (one of
+    :data:`~femreg_fenicsx.forward.SOLVERS`; pass the estimation's, e.g. ``"cg-gamg"``
+    where a direct factorization does not fit in memory).
     """
     if sum(v is not None for v in (inward, pressure, tube)) > 1:
         raise FemregError("synthetic_targets: give at most one of inward, pressure and tube")
     if inward is None and pressure is None and tube is None:
         inward = 0.75
-    fp = forward_problem(scene.with_E(dict(E_true)), meshdata,
+    fp = forward_problem(scene.with_E(dict(E_true)), meshdata, solver=solver,
                         options_prefix="femreg_target_")
     if inward is not None:
         u, _ = fp.solve_prescribed({b.name: inward_radial(inward)
@@ -250,7 +252,8 @@ def table1_case(meshdata: MeshData, *, true_E: float, initial_E: float, mesh_siz
     if targets == "forward":
         target_map = synthetic_targets(scene, target_meshdata or meshdata,
                                        E_true={"inner": true_E}, inward=0.75, noise=noise,
-                                       seed=seed, denoise=denoise, smooth=smooth)
+                                       seed=seed, denoise=denoise, smooth=smooth,
+                                       solver=solver)
     else:
         target_map = analytic_targets(scene, E_true={"inner": true_E}, inward=0.75,
                                       kind=targets)

@@ -119,3 +119,26 @@ def test_estimate_with_cg_gamg_gives_the_direct_E(sphere_mesh, rtol):
     assert abs(d.E["inner"] / 100.0 - 1) < 1e-3, d.E
     assert abs(c.E["inner"] / d.E["inner"] - 1) < (1e-9 if rtol < 1e-10 else 1e-4), (c.E, d.E)
     assert abs(c.iterations - d.iterations) <= 3, (c.iterations, d.iterations)
+
+
+def test_synthetic_targets_use_the_solver_given(spheres, monkeypatch):
+    """The forward run that makes synthetic targets uses the estimation's solver (table1
+    --solver cg-gamg at 1M dofs died in a MUMPS LU factorization of the target run, out of
+    memory), and its targets are MUMPS's to CG's tolerance."""
+    from femreg_fenicsx import experiments  # noqa: PLC0415
+
+    scene, md = spheres
+    used = []
+    real = experiments.forward_problem
+
+    def spy(*args, **kwargs):
+        used.append(kwargs.get("solver"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(experiments, "forward_problem", spy)
+    cg = synthetic_targets(scene, md, E_true={"inner": 150.0}, solver="cg-gamg")
+    direct = synthetic_targets(scene, md, E_true={"inner": 150.0})
+    assert used == ["cg-gamg", "mumps"]
+    for name, t in direct.items():
+        size = np.ptp(t.vertices, axis=0).max()
+        assert np.max(np.abs(cg[name].vertices - t.vertices)) < 1e-9 * size, name

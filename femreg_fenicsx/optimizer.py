@@ -1326,15 +1326,18 @@ def fit_warnings(rf: ReducedFunctional, prof: ProfiledLnE | None, phi: float,
                  sigma: float | None, tol: float) -> list[str]:
     """The profiled mode's answer when its inner force fit is ambiguous. Refitted at the
     answer's E from zero and from perturbed coefficients, the fit ends at a misfit
-    (:attr:`ProfiledLnE.refit_phi`) |ΔΦ| from the run's warm-started one: which local
-    minimum the path carried decides the profiled misfit by |ΔΦ|, so ln E is determined
-    only to about δ = √(2 |ΔΦ| (H⁻¹)_jj), the half-width over which the profiled misfit
-    rises by |ΔΦ|. Warned when 2 |ΔΦ| / σ² > :data:`FIT_AMBIGUITY` (δ above two standard
-    deviations) and δ > 100 ``tol`` (0.1 % by default: on exact targets the stds are
-    tiny and a fit's last digits would count). Measured on the layered box with noisy open
-    targets: from E 10 and 60 the same seed ended up to 0.78 apart in ln E with stds of
-    0.07–0.14, and profiled Φ scanned over E differs by up to 26 σ² between the fits' branches;
-    20 of 32 such runs are flagged. Not collective."""
+    (:attr:`ProfiledLnE.refit_phi`, the farthest of those that fit at least half as well)
+    |ΔΦ| from the run's warm-started one: which local minimum the path carried decides the
+    profiled misfit by |ΔΦ|, so ln E is determined only to about δ = √(2 |ΔΦ| (H⁻¹)_jj),
+    the half-width over which the profiled misfit rises by |ΔΦ|. Warned when
+    2 |ΔΦ| / σ² > :data:`FIT_AMBIGUITY` (δ above two standard deviations) and
+    δ > 100 ``tol`` (0.1 % by default: on exact targets the stds are tiny and a fit's last
+    digits would count). Measured: on the layered box with noisy open targets the same
+    seed ended up to 0.78 apart in ln E from E 10 and 60 with stds of 0.07–0.14, profiled Φ
+    scanned over E differs by up to 26 σ² between the fits' branches, and all 16 seeds are
+    flagged (2|ΔΦ|/σ² 6–62); on noisy closed spheres (Table 1's case 150, σ 1 % of the
+    radius, denoised) the starts 200 and 75 end up to 5 stds apart, all flagged; Table 1's
+    and the box's exact cases pass (δ ≤ 4.1e-5). Not collective."""
     if prof is None or prof.refit_phi is None or not sigma:
         return []
     dphi = abs(prof.refit_phi - phi)

@@ -64,12 +64,15 @@ MAX_RESTARTS = 3
 RESTART_GAIN = 1e-3
 #: at the answer, the inner fit is redone from zero coefficients and from this many
 #: perturbations of the run's own, each coefficient scaled by 1 + REFIT_SPREAD ξ (ξ standard
-#: normal, seeded): the farthest misfit is :attr:`ProfiledLnE.refit_phi` (see
+#: normal, seeded); the refit farthest from the run's misfit, among those below
+#: REFIT_WORSE × it, is :attr:`ProfiledLnE.refit_phi` (see
 #: :func:`~femreg_fenicsx.optimizer.fit_warnings`). Measured on the layered box with noisy
-#: open targets (16 seeds, from E 10 and 60): the zero refit alone flagged 17 of 32 runs,
-#: with the perturbed ones 20
-REFIT_PERTURBED = 4
-REFIT_SPREAD = 0.3
+#: open targets (16 seeds from E 10, 0.5.2 and 0.11): 4 perturbations × (1 + 0.3 ξ) flagged
+#: 11 of 16 runs, 8 × (1 + ξ) all 16; on Table 1's exact cases the latter's perturbed fits
+#: can end at 1e6 × the run's Φ, which REFIT_WORSE leaves out
+REFIT_PERTURBED = 8
+REFIT_SPREAD = 1.0
+REFIT_WORSE = 2.0
 #: rejected outer steps in a row before the run gives up ("no descent direction")
 MAX_REJECTIONS = 12
 
@@ -459,12 +462,13 @@ def run(rf: ReducedFunctional, opts: Any, x: np.ndarray, basis: np.ndarray, E_mi
     # ones: fits that end elsewhere show how far the inner fit's local minima are apart
     # here (no solve: the columns are the final point's; the same on every rank)
     U = point.columns[:, :, point.n_z:]
-    refit_phi = prof._fit(U, None)[1]
     rng = np.random.default_rng(0)
-    for _ in range(REFIT_PERTURBED):
-        y0 = point.y * (1.0 + REFIT_SPREAD * rng.standard_normal(point.y.size))
-        phi_k = prof._fit(U, y0)[1]
-        if abs(phi_k - point.phi) > abs(refit_phi - point.phi):
-            refit_phi = phi_k
+    starts = [None] + [point.y * (1.0 + REFIT_SPREAD * rng.standard_normal(point.y.size))
+                       for _ in range(REFIT_PERTURBED)]
+    # a fit more than REFIT_WORSE times worse than the run's does not fit the data (on
+    # exact targets the perturbed starts can end at 1e6 × the run's Φ): not a rival branch
+    phis = [p for p in (prof._fit(U, y0)[1] for y0 in starts) if p < REFIT_WORSE * point.phi]
+    refit_phi = max(phis, key=lambda p: abs(p - point.phi)) if phis else None
     return point.x, reason, dataclasses.replace(
-        profiled_lnE_of(prof.reported(point), rf, prof.s_theta), refit_phi=float(refit_phi))
+        profiled_lnE_of(prof.reported(point), rf, prof.s_theta),
+        refit_phi=None if refit_phi is None else float(refit_phi))

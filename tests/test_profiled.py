@@ -165,9 +165,9 @@ def test_an_ambiguous_force_fit_is_not_reported_as_trusted(box_mesh):
     have many local minima (the top face's free sideways motion over the noise), and the
     profiled answers depend on the start by several stds. Refitted at the answer from
     zero and from perturbed coefficients, the fit ends far from the run's own, and the
-    result says so (measured, from E 10: 2ΔΦ/σ² = 35, 31 and 62 for seeds 12, 14, 16 —
-    their answers 0.10, −0.19 and −0.39 in ln E, from 60 0.04, +0.24 and +0.12). Then the
-    rule's two thresholds on made-up numbers."""
+    result says so (measured from E 10, seeds 12, 14, 16: 2ΔΦ/σ² = 35, 45, 62 on 0.5.2 with
+    answers +0.10, −0.19, −0.39 in ln E; 69, 47, 34 on 0.11 with −0.21, +0.08, −0.39).
+    Then the rule's two thresholds on made-up numbers."""
     scene = meshmod.layered_box_scene(mesh_size=0.5)
     for seed in (12, 14, 16):
         targets = synthetic_targets(scene, box_mesh, E_true={"top": 30.0}, pressure=1.0,

@@ -1335,9 +1335,9 @@ def fit_warnings(rf: ReducedFunctional, prof: ProfiledLnE | None, phi: float,
     digits would count). Measured: on the layered box with noisy open targets the same
     seed ended up to 0.78 apart in ln E from E 10 and 60 with stds of 0.07–0.14, profiled Φ
     scanned over E differs by up to 26 σ² between the fits' branches, and all 16 seeds are
-    flagged (2|ΔΦ|/σ² 6–62); on noisy closed spheres (Table 1's case 150, σ 1 % of the
-    radius, denoised) the starts 200 and 75 end up to 5 stds apart, all flagged; Table 1's
-    and the box's exact cases pass (δ ≤ 4.1e-5). Not collective."""
+    flagged (2|ΔΦ|/σ² 6–69 on 0.5.2 and 0.11); on noisy closed spheres (Table 1's case
+    150, σ 1 % of the radius, denoised) the starts 200 and 75 end up to 5 stds apart, all
+    flagged; Table 1's and the box's exact cases pass (δ ≤ 4.1e-5). Not collective."""
     if prof is None or prof.refit_phi is None or not sigma:
         return []
     dphi = abs(prof.refit_phi - phi)

@@ -36,8 +36,7 @@ from femreg_fenicsx.exceptions import TargetError
 
 __all__ = ["AnalyticSphere", "DistanceMap", "TargetSurface", "check_target_placement",
            "check_targets", "closest_point_backend", "closest_points", "describe_target",
-           "jet_denoise",
-           "point_triangle_closest", "residual_jacobian", "residuals", "self_intersections",
+           "jet_denoise", "point_triangle_closest", "residual_jacobian", "residuals", "self_intersections",
            "sphere_target", "tangent_skirt", "target_from_displacement"]
 
 log = logging.getLogger(__name__)
@@ -1231,10 +1230,11 @@ def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]]
     """Refuse targets that cannot be the deformed moving surfaces they are matched with, with
     the numbers that show it: an open target of a closed moving surface (a hole in the
     segmentation), a target that intersects itself, an area more than ``AREA_RATIO_LIMIT``
-    times larger or smaller (wrong units: cm against mm is 100×; closed surfaces only), an RMS distance from the
-    surface's vertices larger than ``DISTANCE_LIMIT`` of the surface's size (bounding-box
-    diagonal: another coordinate frame or unit, another surface's target), or two surfaces
-    each at least twice as close to the other's target as to their own (swapped names).
+    times larger or smaller (wrong units: cm against mm is 100×; closed surfaces only), an
+    RMS distance from the surface's vertices larger than ``DISTANCE_LIMIT`` of the surface's
+    size (bounding-box diagonal: another coordinate frame or unit, another surface's
+    target), or two surfaces each at least twice as close to the other's target as to their
+    own (swapped names).
     Not every swap shows: on two concentric spheres the swapped targets are a deformation
     the model can produce (the outer surface pushed onto the inner's target).
     Not collective (global arrays): the same answer on every rank.
@@ -1261,7 +1261,8 @@ def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]]
         X, T = surfaces[name]
         n_rim = (_rim_edge_count(t.triangles) if isinstance(t, TargetSurface) and not t.closed
                  else 0)
-        if n_rim and _is_closed(T):
+        surface_closed = _is_closed(T)
+        if n_rim and surface_closed:
             raise TargetError(
                 f"target {name!r} ({t.source}) is open ({n_rim} boundary edges) but its moving "
                 f"surface {name!r} is closed: expected a closed surface (a hole or a cut in "
@@ -1270,7 +1271,7 @@ def check_target_placement(surfaces: Mapping[str, tuple[np.ndarray, np.ndarray]]
         a_t = t.area if isinstance(t, AnalyticSphere) else _area(t.vertices, t.triangles)
         ratio = a_t / a_s if a_s > 0 else np.inf
         # areas compare only when both are closed (an open face's target may be cut larger)
-        if not n_rim and _is_closed(T) and not (1 / AREA_RATIO_LIMIT <= ratio <= AREA_RATIO_LIMIT):
+        if not n_rim and surface_closed and not (1 / AREA_RATIO_LIMIT <= ratio <= AREA_RATIO_LIMIT):
             raise TargetError(
                 f"target {name!r}: its area {a_t:.4g} is {ratio:.3g} times that of the moving "
                 f"surface {name!r} ({a_s:.4g}); expected within 1/{AREA_RATIO_LIMIT:g} … "

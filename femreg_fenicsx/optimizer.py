@@ -1342,17 +1342,19 @@ def fit_warnings(rf: ReducedFunctional, prof: ProfiledLnE | None, phi: float,
         return []
     dphi = abs(prof.refit_phi - phi)
     ratio = 2.0 * dphi / sigma**2
+    if ratio <= FIT_AMBIGUITY:
+        return []
     out = []
     for name, ic in zip(rf.E_names, prof.inverse_curvature):
-        delta = math.sqrt(2.0 * dphi * max(float(ic), 0.0))
-        if ratio > FIT_AMBIGUITY and delta > 100.0 * tol:
+        delta = math.sqrt(2.0 * dphi * max(float(ic), 0.0))  # = √ratio standard deviations
+        if delta > 100.0 * tol:
             out.append(
                 f"E[{name}] is not determined to its standard deviation: the force fit at the "
                 f"answer is ambiguous (refitted from other coefficients it ends at phi "
                 f"{prof.refit_phi:.6e} against the run's {phi:.6e}, 2 dphi / sigma^2 = "
                 f"{ratio:.3g}), so the profiled misfit depends on the fit's path and ln E "
-                f"only to about {delta:.2g} ({delta / (sigma * math.sqrt(max(float(ic), 1e-300))):.2g} "
-                "standard deviations); use mode = 'joint', which fits E and the forces together")
+                f"only to about {delta:.2g} ({math.sqrt(ratio):.2g} standard deviations); "
+                "use mode = 'joint', which fits E and the forces together")
     return out
 
 

@@ -141,8 +141,9 @@ class ProfiledLnE:
     nodal: bool = False
     #: nodal forces: the residual standard deviation the force prior's weight used
     sigma: float | None = None
-    #: the profiled mode: Φ of the inner force fit at the final E started from zero
-    #: coefficients (the run's own fit is warm-started along its path), for
+    #: the profiled mode: Φ of the inner force fit redone at the final E from zero and from
+    #: perturbed coefficients (the run's own fit is warm-started along its path), the
+    #: farthest from the run's Φ among those below twice it, for
     #: :func:`~femreg_fenicsx.optimizer.fit_warnings`; None elsewhere
     refit_phi: float | None = None
 
